@@ -124,6 +124,8 @@ class Group:
     lora_rank: int = 32
     lora_alpha: float = 16.0
     text_len: int = 40
+    devices: int = 0                 # the first n devices (0: all of them)
+    fsdp: int = 1                    # mesh fsdp axis size (-1: all the group's devices)
 
     def candidates(self) -> list[int]:
         out = sorted(set(self.batches))
@@ -247,54 +249,12 @@ def abstract_batch(cfg: vla_lib.VLAConfig, rows: dict, sharding) -> dict:
                         shapes)
 
 
-# Containers whose blocks `scan_layers` stacks on a leading layer axis (nnx.vmap).
-STACKED = ("llm/layers", "featurizer/vits/*/blocks")
-
-
-def _path_str(path) -> str:
-    s = "/".join(str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))) for k in path)
-    return s[:-len("/value")] if s.endswith("/value") else s
-
-
-def _stacked_prefix(path: str) -> str | None:
-    parts = path.split("/")
-    for pat in STACKED:
-        pp = pat.split("/")
-        if len(parts) > len(pp) and all(a == b or b == "*" for a, b in zip(parts, pp)):
-            return "/".join(parts[:len(pp)])
-    return None
-
-
-def unrolled_shapes(state, scan: bool) -> dict[str, jax.ShapeDtypeStruct]:
-    """`{path: ShapeDtypeStruct}` of a state in the unrolled (loop) layout.
-
-    `oat_jax.train.flops` reads matmul weights by rank (>= 2) and unused ViT blocks by their
-    path index (`.../blocks/<j>`), i.e. the loop layout. Under `scan_layers` a stacked leaf
-    `(layers, ...)` would count its norms and biases as matmuls and its unused last block as
-    run; splitting it into per-layer entries `<container>/<i>/<rest>` keeps those rules exact.
-    """
-    out = {}
-    for p, x in jax.tree_util.tree_flatten_with_path(state)[0]:
-        path = _path_str(p)
-        pre = _stacked_prefix(path) if scan else None
-        if pre is None:
-            out[path] = jax.ShapeDtypeStruct(x.shape, x.dtype)
-            continue
-        rest = path[len(pre) + 1:]
-        for i in range(x.shape[0]):
-            out[f"{pre}/{i}/{rest}"] = jax.ShapeDtypeStruct(x.shape[1:], x.dtype)
-    return out
-
-
 def train_flops_per_sample(cfg: vla_lib.VLAConfig, factory: state_lib.StateFactory,
                            text_len: int, num_visual: int) -> float:
-    """Model FLOPs of one training sample (`oat_jax.train.flops`), on the unrolled layout;
-    each ViT's patch embedding sees the patches only (not the prefix tokens)."""
+    """Model FLOPs of one training sample (`oat_jax.train.flops`, unrolled layout)."""
     comps, over = flops_lib.vla_components(cfg, text_len, num_visual)
-    for i, v in enumerate(cfg.featurizer.vits):
-        over[f"featurizer/vits/{i}/patch_embed"] = v.grid[0] * v.grid[1]
-    trained = flops_lib.matmul_params(unrolled_shapes(factory.abstract.params, cfg.scan_layers))
-    frozen = flops_lib.matmul_params(unrolled_shapes(factory.abstract.frozen, cfg.scan_layers))
+    trained = flops_lib.matmul_params(factory.abstract.params, scan=cfg.scan_layers)
+    frozen = flops_lib.matmul_params(factory.abstract.frozen, scan=cfg.scan_layers)
     return flops_lib.train_flops_per_sample(comps, {**frozen, **trained}, trained, over)
 
 
@@ -371,7 +331,8 @@ def _base_row(g: Group, attn: str | None, note: str, on_device: bool = True) -> 
     row.pop("max_batch")
     row.update(attention=attn or ("xla" if on_device else g.attention), note=note,
                device=jax.devices()[0].device_kind if on_device else None,
-               n_devices=jax.device_count() if on_device else None, jax=jax.__version__)
+               n_devices=(g.devices or jax.device_count()) if on_device else g.devices or None,
+               jax=jax.__version__)
     return row
 
 
@@ -395,7 +356,11 @@ def _setup(g: Group, attn: str | None) -> _Setup:
     trainable = vla_lib.trainable_filter(cfg)
     schedule = optim.make_schedule(5e-4 if g.mode == "lora" else 2e-5, 1000)
     tx = optim.make_optimizer(schedule, clip_norm=1.0)   # OpenVLA: AdamW, clip 1.0
-    mesh = mesh_lib.make_mesh()
+    devices = jax.devices()[:g.devices] if g.devices else jax.devices()
+    if g.devices > len(devices):
+        raise ValueError(f"group {g.key()} asks for {g.devices} devices; "
+                         f"{len(devices)} are present")
+    mesh = mesh_lib.make_mesh(data=-1 if g.fsdp != -1 else 1, fsdp=g.fsdp, devices=devices)
     factory = state_lib.StateFactory(make_model_fn(cfg, trainable, g.param_dtype), tx, mesh,
                                      trainable=trainable)
     num_visual = num_visual_tokens(cfg.visual_tokenizer, cfg.featurizer.grid, cfg.n_slots,
@@ -455,7 +420,7 @@ def _run_group(g: Group, opts, deadline, attn, note: str = "") -> list[dict]:
     t_group = time.perf_counter()
     su = _setup(g, attn)
     counts = su.factory.param_counts()
-    n_dev = jax.device_count()
+    n_dev = su.factory.mesh.devices.size
     peak = (opts.peak_tflops * 1e12 if opts.peak_tflops
             else metrics_lib.peak_flops(jax.devices()[0].device_kind))
     base = _base_row(g, attn, note)
@@ -644,7 +609,8 @@ def _fmt(v, spec):
 
 
 # Fields that tell one group's rows from another's (everything but the batch).
-GROUP_FIELDS = ("size", "tokenizer", "mode", "remat", "scan", "attention", "param_dtype")
+GROUP_FIELDS = ("size", "tokenizer", "mode", "remat", "scan", "attention", "param_dtype",
+                "devices", "fsdp")
 
 
 def _gkey(r: dict) -> tuple:

@@ -164,3 +164,26 @@ def test_analytic_flops_and_peaks():
     assert metrics_lib.peak_flops("NVIDIA H100 80GB HBM3") == 989e12
     assert metrics_lib.peak_flops("NVIDIA H100 PCIe") == 756e12
     assert metrics_lib.peak_flops("cpu") is None
+
+
+def test_matmul_params_unrolls_scanned_layers():
+    """A scanned state counts like its loop layout: stacked (L, ...) leaves split per layer,
+    so stacked norm scales (L, D) are not counted as matmuls and unused blocks stay named."""
+    import jax
+    from flax import nnx
+    from oat_jax.models import vla as vla_lib
+    kw = dict(vision="vit-tiny-test", image_size=64, llm="llama-tiny-test", vocab_size=128,
+              dtype="float32", param_dtype="float32")
+    states = [nnx.state(nnx.eval_shape(lambda s=s: vla_lib.build_vla(
+        vla_lib.VLAConfig(scan_layers=s, **kw)))) for s in (False, True)]
+    loop_mm = flops_lib.matmul_params(states[0])
+    scan_mm = flops_lib.matmul_params(states[1], scan=True)
+    assert scan_mm == loop_mm
+    naive = flops_lib.matmul_params(states[1])   # stacked leaves read as they are
+    assert sum(naive.values()) > sum(loop_mm.values())
+    # every rank >= 2 leaf of the loop layout, none of its lookup tables
+    flat = {flops_lib.keypath_str(p): x for p, x in jax.tree_util.tree_flatten_with_path(
+        states[0])[0]}
+    want = {k: x.size for k, x in flat.items() if x.ndim >= 2 and not
+            set(k.split("/")) & set(flops_lib.TABLES)}
+    assert loop_mm == want

@@ -45,15 +45,51 @@ class Component:
 TABLES = ("embed_tokens", "pos_embed", "cls_token", "reg_token")
 
 
-def matmul_params(state, skip: Sequence[str] = TABLES) -> dict[str, int]:
-    """{path: size} of the parameters used as matmul weights (rank >= 2, not lookup
-    tables), paths as `checkpoint.keypath_str` writes them."""
+# Containers whose blocks `scan_layers` stacks on a leading layer axis (nnx.vmap); '*' is
+# any one path part.
+STACKED = ("llm/layers", "*/vits/*/blocks")
+
+
+def _stacked_prefix(path: str, stacked: Sequence[str]) -> str | None:
+    parts = path.split("/")
+    for pat in stacked:
+        pp = pat.split("/")
+        if len(parts) > len(pp) and all(a == b or b == "*" for a, b in zip(parts, pp)):
+            return "/".join(parts[:len(pp)])
+    return None
+
+
+def unrolled_shapes(state, stacked: Sequence[str] = STACKED) -> dict[str, jax.ShapeDtypeStruct]:
+    """`{path: ShapeDtypeStruct}` of a state in the unrolled (loop) layout.
+
+    The FLOP rules read matmul weights by rank (>= 2) and unused ViT blocks by their path
+    index (`.../blocks/<j>`), i.e. the loop layout. Under `scan_layers` a stacked leaf
+    `(layers, ...)` would count its norms and biases as matmuls and its unused last block as
+    run; splitting it into per-layer entries `<container>/<i>/<rest>` keeps the rules exact.
+    """
     out = {}
     for p, x in jax.tree_util.tree_flatten_with_path(state)[0]:
-        s = keypath_str(p)
-        if getattr(x, "ndim", 0) >= 2 and not set(s.split("/")) & set(skip):
-            out[s] = int(np.prod(x.shape))
+        if not hasattr(x, "shape"):
+            continue
+        path = keypath_str(p)
+        pre = _stacked_prefix(path, stacked)
+        if pre is None:
+            out[path] = jax.ShapeDtypeStruct(x.shape, x.dtype)
+            continue
+        rest = path[len(pre) + 1:]
+        for i in range(x.shape[0]):
+            out[f"{pre}/{i}/{rest}"] = jax.ShapeDtypeStruct(x.shape[1:], x.dtype)
     return out
+
+
+def matmul_params(state, skip: Sequence[str] = TABLES, scan: bool = False) -> dict[str, int]:
+    """{path: size} of the parameters used as matmul weights (rank >= 2, not lookup
+    tables), paths as `checkpoint.keypath_str` writes them, in the unrolled layout
+    (`scan`: the state stacks its layers, see `unrolled_shapes`)."""
+    leaves = (unrolled_shapes(state).items() if scan else
+              ((keypath_str(p), x) for p, x in jax.tree_util.tree_flatten_with_path(state)[0]))
+    return {s: int(np.prod(x.shape)) for s, x in leaves
+            if getattr(x, "ndim", 0) >= 2 and not set(s.split("/")) & set(skip)}
 
 
 def train_flops_per_sample(components: Sequence[Component], all_params: Mapping[str, int],
@@ -89,21 +125,30 @@ def train_flops_per_sample(components: Sequence[Component], all_params: Mapping[
     return total
 
 
-def vla_components(vla_cfg, text_len: int, num_visual_tokens: int) -> tuple[list[Component],
-                                                                               dict[str, int]]:
-    """Components of `oat_jax.models.vla.VLA` and the LM-head override (A + 1 positions)."""
-    fc = vla_cfg.featurizer
-    comps = []
+def featurizer_components(fc, prefix: str) -> tuple[list[Component], dict[str, int]]:
+    """Components of a (fused) ViT featurizer under `prefix` and its overrides: each ViT's
+    patch embedding sees the patches only (not the prefix tokens)."""
+    comps, over = [], {}
     for i, v in enumerate(fc.vits):
         t = v.grid[0] * v.grid[1] + v.num_prefix_tokens
         # The featurizer stops at `layer`: later blocks and the final norm never run.
         depth = v.depth + fc.layer + 1 if fc.layer < 0 else fc.layer + 1
-        pre = f"featurizer/vits/{i}"
+        pre = f"{prefix}/vits/{i}"
         unused = tuple(f"{pre}/blocks/{j}" for j in range(depth, v.depth))
         comps.append(Component(pre, t, (depth, t, v.width), exclude=unused))
+        over[f"{pre}/patch_embed"] = v.grid[0] * v.grid[1]
+    return comps, over
+
+
+def vla_components(vla_cfg, text_len: int, num_visual_tokens: int) -> tuple[list[Component],
+                                                                               dict[str, int]]:
+    """Components of `oat_jax.models.vla.VLA` and its overrides (patch embeddings, the LM
+    head at the A + 1 predicted positions)."""
+    comps, over = featurizer_components(vla_cfg.featurizer, "featurizer")
     lc = vla_cfg.llm_config
     seq = text_len + num_visual_tokens
     comps += [Component("visual_tokenizer", num_visual_tokens),
               Component("projector", num_visual_tokens),
               Component("llm", seq, (lc.num_layers, seq, lc.hidden_size))]
-    return comps, {"llm/lm_head": vla_cfg.action_dim + 1}
+    over["llm/lm_head"] = vla_cfg.action_dim + 1
+    return comps, over

@@ -147,8 +147,8 @@ def _objects_stage(config) -> Stage:
                                              patch_size=config.model.patch_size)
         return slots.loss_fn(model.head, {"features": feats, "target": target}, rng)
 
-    return Stage(model_fn, loss_fn, _plain_trainable(config), _encoder_components(config),
-                 {}, _num_patches(config))
+    return Stage(model_fn, loss_fn, _plain_trainable(config), *_encoder_components(config),
+                 _num_patches(config))
 
 
 def _gripper_stage(config) -> Stage:
@@ -170,8 +170,8 @@ def _gripper_stage(config) -> Stage:
         return gripper.loss_fn(model.head, {"features": feats, "images": batch["images"],
                                             "keypoint": kp}, rng)
 
-    comps = _encoder_components(config) if gcfg.use_features else []
-    return Stage(model_fn, loss_fn, _plain_trainable(config), comps, {},
+    comps, over = _encoder_components(config) if gcfg.use_features else ([], {})
+    return Stage(model_fn, loss_fn, _plain_trainable(config), comps, over,
                  _num_patches(config))
 
 
@@ -185,19 +185,12 @@ def _num_patches(config) -> int:
     return g * g
 
 
-def _encoder_components(config) -> list:
+def _encoder_components(config) -> tuple[list, dict[str, int]]:
     from oat_jax.models.featurizer import featurizer_config
     m = config.model
     fcfg = featurizer_config(m.vision, layer=m.vision_layer, image_size=m.image_size)
-    comps = []
-    for i, v in enumerate(fcfg.vits):
-        t = v.grid[0] * v.grid[1] + v.num_prefix_tokens
-        depth = v.depth + fcfg.layer + 1 if fcfg.layer < 0 else fcfg.layer + 1
-        pre = f"encoder/vits/{i}"
-        comps.append(flops_lib.Component(pre, t, (depth, t, v.width), exclude=tuple(
-            f"{pre}/blocks/{j}" for j in range(depth, v.depth))))
-    comps.append(flops_lib.Component("head", _num_patches(config)))
-    return comps
+    comps, over = flops_lib.featurizer_components(fcfg, "encoder")
+    return comps + [flops_lib.Component("head", _num_patches(config))], over
 
 
 # ----------------------------------------------------------------------------- setup
@@ -353,9 +346,9 @@ def _restore_or_init(config, workdir: str, factory: state_lib.StateFactory,
 
 
 def _flops_per_step(config, stage: Stage, factory: state_lib.StateFactory) -> float:
-    all_mm = flops_lib.matmul_params(factory.abstract.params)
-    all_mm.update(flops_lib.matmul_params(factory.abstract.frozen))
-    trained = flops_lib.matmul_params(factory.abstract.params)
+    scan = bool(config.model.get("scan_layers", False))
+    trained = flops_lib.matmul_params(factory.abstract.params, scan=scan)
+    all_mm = {**flops_lib.matmul_params(factory.abstract.frozen, scan=scan), **trained}
     return config.train.batch_size * flops_lib.train_flops_per_sample(
         stage.components, all_mm, trained, stage.overrides)
 
