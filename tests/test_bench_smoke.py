@@ -186,3 +186,38 @@ def test_peer_lora_math():
         a_, b_ = layer.lora_A.double(), layer.lora_B.double()
         want = x.double() @ w.T + b + (16.0 / 4) * (x.double() @ a_.T @ b_.T)
     np.testing.assert_allclose(got.numpy(), want.numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_scaling_groups_and_efficiency():
+    sc = _load("scaling")
+    groups = sc.scaling_groups("7b", "full", ["oat"], [1, 4], [32, 64], remat="dots")
+    assert [(g.devices, g.fsdp, g.batches) for g in groups] == [(1, -1, (32, 64)),
+                                                                (4, -1, (128, 256))]
+    rows = [dict(tokenizer="oat", n_devices=1, batch=32, samples_per_s=40.0, status="ok"),
+            dict(tokenizer="oat", n_devices=4, batch=128, samples_per_s=144.0, status="ok"),
+            dict(tokenizer="oat", n_devices=4, batch=256, samples_per_s=150.0, status="ok"),
+            dict(tokenizer="oat", n_devices=8, batch=256, status="OOM (run)")]
+    eff = {(r["n_devices"], r["per_device_batch"]): r for r in sc.efficiency(rows)}
+    assert eff[(4, 32)]["samples_per_s_per_device"] == 36.0
+    assert eff[(4, 32)]["efficiency"] == pytest.approx(36.0 / 40.0)
+    assert eff[(4, 64)]["efficiency"] is None          # no 1-device row at 64 per device
+    assert (8, 32) not in eff
+    assert "OOM (run)" in sc.table(rows)
+
+
+def test_scaling_runs_on_fake_devices(tmp_path):
+    """1 and 2 CPU devices on the fsdp axis: both run, the global batch is n x per-device."""
+    import subprocess
+    out = tmp_path / "scaling.jsonl"
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=(
+        "--xla_force_host_platform_device_count=2 "
+        "--xla_cpu_enable_concurrency_optimized_scheduler=false"))
+    subprocess.run([sys.executable, os.path.join(ROOT, "bench", "scaling.py"), "--size=tiny",
+                    "--tokenizers=oat", "--devices=1,2,4", "--per_device_batch=2",
+                    "--dtype=float32", "--param_dtype=float32", "--remat=none", "--isolate=0",
+                    "--warmup=1", "--iters=1", "--window=1", "--fast_compile=true",
+                    f"--out={out}"], env=env, check=True, timeout=300)
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [(r["n_devices"], r["batch"], r["status"]) for r in rows] == [(1, 2, "ok"),
+                                                                         (2, 4, "ok")]
+    assert all(np.isfinite(r["loss"]) for r in rows)
