@@ -925,9 +925,7 @@ def load_annotator(objects_path: str, gripper_path: str):
         if config.get("stage") != stage:
             raise ckpt_lib.CheckpointError(f"{path} is a {config.get('stage')!r} checkpoint; "
                                            f"expected a {stage!r} one")
-        make = {"objects": loop._objects_stage, "gripper": loop._gripper_stage}[stage]
-        model_fn = make(config).model_fn
-        graphdef, state = nnx.split(nnx.eval_shape(lambda: model_fn(nnx.Rngs(0))))
+        graphdef, state = nnx.split(loop.annotator_model(config))
         try:
             nnx.replace_by_pure_dict(state, variables)
         except (KeyError, ValueError) as e:

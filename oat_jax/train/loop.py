@@ -180,6 +180,17 @@ def _plain_trainable(config):
     return state_lib.trainable_filter("all" if kind == "auto" else kind, 0)
 
 
+def annotator_model(config) -> nnx.Module:
+    """The abstract (`nnx.eval_shape`) encoder + head of an 'objects' or 'gripper' stage
+    config: the module a checkpoint of that stage restores into."""
+    make = {"objects": _objects_stage, "gripper": _gripper_stage}.get(config.get("stage"))
+    if make is None:
+        raise ValueError(f"annotator_model needs an 'objects' or 'gripper' config; got stage "
+                         f"{config.get('stage')!r}")
+    model_fn = make(config).model_fn
+    return nnx.eval_shape(lambda: model_fn(nnx.Rngs(0)))
+
+
 def _num_patches(config) -> int:
     g = config.model.image_size // config.model.patch_size
     return g * g
