@@ -144,7 +144,7 @@ def test_bad_layer_and_config(tiny):
         model(jnp.zeros((1, 64, 64, 3), jnp.uint8), layer=2)
     with pytest.raises(ValueError, match="not divisible by patch"):
         vit_config("vit-tiny-test", image_size=60)
-    with pytest.raises(TypeError, match="unknown ViTConfig field"):
+    with pytest.raises(ValueError, match="unknown ViTConfig field"):
         vit_config("vit-tiny-test", widht=3)
     with pytest.raises(KeyError, match="unknown ViT variant"):
         vit_config("vit-huge")

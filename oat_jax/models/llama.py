@@ -38,6 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from oat_jax.models import variants
+
 REMAT_POLICIES = {
     "none": None,
     "full": jax.checkpoint_policies.nothing_saveable,
@@ -114,13 +116,7 @@ VARIANTS: dict[str, LlamaConfig] = {
 
 def llama_config(name: str, **overrides) -> LlamaConfig:
     """`VARIANTS[name]` with fields replaced by `overrides` (e.g. `scan_layers=True`)."""
-    if name not in VARIANTS:
-        raise KeyError(f"unknown Llama variant {name!r}; known: {sorted(VARIANTS)}")
-    fields = {f.name for f in dataclasses.fields(LlamaConfig)}
-    bad = sorted(set(overrides) - fields)
-    if bad:
-        raise ValueError(f"unknown LlamaConfig field(s) {bad}; fields: {sorted(fields)}")
-    return dataclasses.replace(VARIANTS[name], **overrides)
+    return variants.variant(VARIANTS, name, "Llama", **overrides)
 
 
 def positions_from_mask(attn_mask: jax.Array) -> jax.Array:

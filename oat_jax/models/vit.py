@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from oat_jax.models import variants
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 HALF = (0.5, 0.5, 0.5)
@@ -123,13 +125,7 @@ VARIANTS: dict[str, ViTConfig] = {
 
 def vit_config(name: str, **overrides) -> ViTConfig:
     """Variant `name` from `VARIANTS` with fields replaced by `overrides`."""
-    if name not in VARIANTS:
-        raise KeyError(f"unknown ViT variant {name!r}; known: {sorted(VARIANTS)}")
-    fields = {f.name for f in dataclasses.fields(ViTConfig)}
-    bad = sorted(set(overrides) - fields)
-    if bad:
-        raise TypeError(f"unknown ViTConfig field(s) {bad}; fields: {sorted(fields)}")
-    return dataclasses.replace(VARIANTS[name], **overrides)
+    return variants.variant(VARIANTS, name, "ViT", **overrides)
 
 
 def _remat_policy(remat: RematPolicy):
