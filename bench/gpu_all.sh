@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# First GPU call of a session: the headline number of each GPU issue, in priority order,
+# each stage under its own wall-clock cap so one slow stage cannot eat the rest (#8 train
+# throughput 7B + sim_small, 7B latency; #4 simulator throughput + stability; #7 eval).
+# bench/gpu_perf.sh (with the torch peer) and bench/gpu_sim.sh hold the fuller grids.
+#
+#   bash bench/gpu_all.sh            # results (logs + JSON lines) in $OUT
+set -u
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+LOG="$OUT/gpu.txt"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$LOG"
+stage() {  # name cap cmd...
+  local name=$1 cap=$2; shift 2
+  local t0=$SECONDS
+  echo "== $name (cap ${cap}s)" >> "$OUT/stages.log"
+  timeout -k 10 "$cap" "$@" >> "$OUT/stages.log" 2>&1
+  echo "stage $name rc=$? $((SECONDS - t0))s" | tee -a "$LOG"
+}
+TT="python bench/train_throughput.py --isolate=true --parallel_compile=6 --cache_dir=/tmp/oat_jax_xla_cache"
+stage train7b 235 $TT --sizes=7b --tokenizers=oat,patches --modes=lora --batches=16,32,64,128 \
+  --time_budget_s=220 --out="$OUT/train.jsonl"
+stage train_small 75 $TT --sizes=sim_small --tokenizers=oat,patches --modes=full \
+  --batches=64,256 --time_budget_s=65 --out="$OUT/train.jsonl"
+stage latency 100 python bench/latency.py --scan_layers --batches=1,64 --iters=10 \
+  --out="$OUT/latency.jsonl"
+stage sim 60 python bench/sim_throughput.py --batch=1024 --resolution=128 --steps=20 --repeats=2
+stage stability 50 python -m oat_jax.sim.env --envs 256 --steps 2000
+stage eval 70 python bench/eval_throughput.py --variants= --batches=1024 --max_steps=60
+grep -h '"status": "ok"' "$OUT/train.jsonl" | python -c "
+import json,sys
+for l in sys.stdin:
+  r=json.loads(l); print(r['size'],r['tokenizer'],r['mode'],r['batch'],round(r['samples_per_s'],1),'samples/s', 'MFU %.1f%%'%(100*(r['mfu'] or 0)))"
+grep -h "ms\|steps/s\|nan_envs\|env_steps" "$OUT/stages.log" | tail -n 30
