@@ -1,0 +1,515 @@
+"""Held-out metrics and pictures of the helper models: object masks and gripper keypoint.
+
+    python -m oat_jax.annotator_eval --objects=runs/objects_sim --gripper=runs/gripper_sim \
+        --data=data/heldout --out=runs/annotator_eval
+    python -m oat_jax.annotator_eval --oracle --data=data/heldout --out=runs/oracle_eval
+
+(`python -m oat_jax.sim.generate --suites=spatial --demos_per_task=2 --resolution=64
+--out=data/heldout --seed=7` makes a held-out set: a seed other than training's.)
+Prints a markdown table, writes `annotator_metrics.json` and `overlays.png` under --out.
+`--oracle` scores the simulator's own labels through the same harness (masks:
+`visual_tokens.label_masks` of the segmentation; keypoint: `obs/gripper_px`): FG-ARI / mBO at
+the patch grid and every gripper rate are then exactly 1 (with at most N - 2 visible
+objects), a check of the harness; its pixel FG-ARI is the ceiling any patch-grid mask
+reaches (below).
+
+Frames: of every task file (sorted paths), the first `episodes_per_task` demos; of each,
+`frames_per_episode` evenly spaced frames `floor(linspace(0, T-1, F) + 0.5)` (all frames if
+T < F). They are brought to the annotator's input size S exactly as the training pipeline
+does (`data/transforms.py`: images `resize_image`, area / bilinear; labels `resize_labels`,
+nearest; keypoints scaled by S / W, S / H and valid iff visible and inside the image).
+
+Masks, as DINOSAUR / FT-Dinosaur evaluate (their code: the decoder's patch masks are resized
+to the target segmentation with `F.interpolate(mode='bilinear')`, then one-hot argmax):
+- `fg_ari`, `mbo` (the headline numbers): the soft patch masks (B, N, Hp*Wp) are upsampled
+  bilinearly (half-pixel centres, torch's `align_corners=False`) to the S x S label map and
+  argmaxed over slots (ties -> lowest slot); scored against the S x S segmentation.
+- `fg_ari_patch`, `mbo_patch`: at the patch grid instead (argmax of the masks against the
+  majority label of each patch, `segmentation_metrics.labels_to_patches`): what the VLA's
+  pooling sees. Lenient: an object that wins no patch's majority drops out of the truth.
+Patch masks cannot draw sub-patch edges, so the pixel numbers have a ceiling well below 1
+when objects are small next to a patch. Measured with the oracle on `data/sim_tiny` (64 px,
+2 episodes x 8 frames of 10 spatial tasks): FG-ARI / mBO at pixels 0.54 / 0.22 with an 8 x 8
+grid (configs tiny and sim_small), 0.87 / 0.58 at 16 x 16, 0.97 / 0.85 at 32 x 32; 1 / 1 at
+the patch grid in every case.
+Foreground = every label but `hdf5.SEG_BACKGROUND` (0: floor and table), so the gripper
+(label 1) counts as one more object (the oracle gives it its own slot), as does each catalogue
+object (2 + i). FG-ARI is averaged over frames with a foreground pixel, mBO over frames with
+a true object; both per frame first (as DINOSAUR's image metrics).
+
+Gripper (`segmentation_metrics.keypoint_metrics`, rates over frames whose true keypoint is
+valid): `box_iou_0.8` is the paper's measure, IoU > 0.8 of the 64 x 32 boxes centred on the
+predicted and the true keypoint at 224 px. IoU is invariant to a common scaling of both boxes,
+so it is computed in the model's S-px frame with the box scaled by S / 224 (exactly the
+224-px value, without rounding the patch side); `mean_px_err_224` is the error in that 224-px
+frame, `mean_px_err` in model pixels; `within_patch` = error < one model patch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import math
+import os
+import sys
+from collections.abc import Sequence
+from typing import Any, Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from oat_jax import fileio
+from oat_jax import segmentation_metrics as sm
+from oat_jax import visual_tokens
+from oat_jax import viz
+from oat_jax.annotate import Annotator
+from oat_jax.data import hdf5
+from oat_jax.data import transforms as T
+
+METRICS_FILE = "annotator_metrics.json"
+OVERLAYS_FILE = "overlays.png"
+PAPER_SIDE = 224            # the paper's detector box is defined at 224 x 224 input
+OVERLAY_MIN_SIDE = 256      # small frames are upscaled (nearest) to at least this side
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleAnnotator:
+    """The simulator's labels as an annotator: masks `visual_tokens.label_masks` of the
+    segmentation at the model input (what training's 'oracle' source feeds the VLA), the
+    keypoint `obs/gripper_px` scaled to it. Scores the harness, not a model.
+
+    n_slots: N; patch_size: the patch side p in model pixels (grid S / p).
+    """
+
+    n_slots: int = 7
+    patch_size: int = 8
+
+    def __call__(self, labels: np.ndarray, keypoints: np.ndarray) -> tuple[np.ndarray,
+                                                                          np.ndarray]:
+        """labels (B, S, S) uint8, keypoints (B, 3) [x, y, valid] model px ->
+        (masks (B, N, (S/p)^2) float32, keypoints (B, 3) float32)."""
+        s = labels.shape[-1]
+        grid = (s // self.patch_size, s // self.patch_size)
+        masks = visual_tokens.label_masks(labels, self.n_slots, grid,
+                                          first_object=hdf5.SEG_FIRST_OBJECT,
+                                          background=hdf5.SEG_BACKGROUND, xp=np)
+        return masks.astype(np.float32), np.asarray(keypoints, np.float32)
+
+
+AnyAnnotator = Union[Annotator, OracleAnnotator]
+
+
+# ---- held-out frames ------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class HeldoutFrames:
+    """Held-out frames at the model input size S.
+
+    images (F, S, S, 3) uint8; labels (F, S, S) uint8 segmentation (nearest-resized);
+    keypoints (F, 3) float32 [x, y, valid] in model pixels; frame (F, 3) int32 (file,
+    demo, t); files: the task-file paths; source_hw: the dataset's (H, W).
+    """
+
+    images: np.ndarray
+    labels: np.ndarray
+    keypoints: np.ndarray
+    frame: np.ndarray
+    files: tuple[str, ...]
+    source_hw: tuple[int, int]
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def take(self, idx: np.ndarray) -> "HeldoutFrames":
+        return dataclasses.replace(self, images=self.images[idx], labels=self.labels[idx],
+                                   keypoints=self.keypoints[idx], frame=self.frame[idx])
+
+
+def frame_indices(length: int, n: int) -> np.ndarray:
+    """`n` evenly spaced frames of a demo of `length` (the first, and the last if n > 1):
+    floor(linspace(0, length - 1, n) + 0.5) (round half up: distinct whenever n <= length);
+    every frame if length < n."""
+    if length <= 0 or n <= 0:
+        raise ValueError(f"frame_indices wants length, n >= 1; got {length}, {n}")
+    n = min(n, length)
+    return np.floor(np.linspace(0, length - 1, n) + 0.5).astype(np.int64)
+
+
+def load_heldout_frames(dataset_dir: str, image_size: int | None = None, *,
+                        episodes_per_task: int = 2, frames_per_episode: int = 8
+                        ) -> HeldoutFrames:
+    """Reads the evaluation frames (module docstring) and resizes them to `image_size`
+    (None: the dataset's own square resolution).
+
+    Raises FileNotFoundError for a missing directory / no task files, ValueError (naming
+    file, demo and key) for a demo without the labels or with mismatched image sizes.
+    """
+    if episodes_per_task < 1 or frames_per_episode < 1:
+        raise ValueError(f"episodes_per_task and frames_per_episode must be >= 1; got "
+                         f"{episodes_per_task}, {frames_per_episode}")
+    tasks = hdf5.open_dataset(dataset_dir)
+    images, labels, kps, where = [], [], [], []
+    source_hw = None
+    for fi, task in enumerate(tasks):
+        with task:
+            if task.num_demos == 0:
+                raise ValueError(f"{task.path}: no demos")
+            for di in range(min(episodes_per_task, task.num_demos)):
+                for key in (hdf5.AGENTVIEW_RGB, hdf5.AGENTVIEW_SEG, hdf5.GRIPPER_PX):
+                    if not task.has(key, di):
+                        raise ValueError(
+                            f"{task.path} {task.demo_names[di]}: no {key!r}; the annotator "
+                            f"metrics need the simulator's labels ({hdf5.AGENTVIEW_SEG!r}, "
+                            f"{hdf5.GRIPPER_PX!r}), which oat_jax.sim.generate writes")
+                t = frame_indices(int(task.lengths[di]), frames_per_episode)
+                img = task.read(di, hdf5.AGENTVIEW_RGB, t)
+                seg = task.read(di, hdf5.AGENTVIEW_SEG, t)
+                px = np.asarray(task.read(di, hdf5.GRIPPER_PX, t), np.float32)
+                name = f"{task.path} {task.demo_names[di]}"
+                if img.ndim != 4 or img.shape[-1] != 3 or img.dtype != np.uint8:
+                    raise ValueError(f"{name}: {hdf5.AGENTVIEW_RGB!r} is {img.shape} "
+                                     f"{img.dtype}, expected (T, H, W, 3) uint8")
+                if seg.shape != img.shape[:3]:
+                    raise ValueError(f"{name}: {hdf5.AGENTVIEW_SEG!r} is {seg.shape}, the "
+                                     f"images {img.shape[:3]}")
+                if source_hw is None:
+                    source_hw = tuple(img.shape[1:3])
+                elif tuple(img.shape[1:3]) != source_hw:
+                    raise ValueError(f"{name}: images are {img.shape[1:3]}, earlier files "
+                                     f"{source_hw}; one dataset has one image size")
+                images.append(img)
+                labels.append(seg)
+                kps.append(px)
+                where.append(np.stack([np.full_like(t, fi), np.full_like(t, di), t], 1))
+    h, w = source_hw
+    s = image_size or h
+    if image_size is None and h != w:
+        raise ValueError(f"dataset images are {h}x{w}; pass image_size (models take "
+                         "square inputs)")
+    images, labels, px = (np.concatenate(x) for x in (images, labels, kps))
+    images = np.stack([T.resize_image(im, (s, s)) for im in images])
+    labels = np.stack([T.resize_labels(sg, (s, s)) for sg in labels])
+    xy = px[:, :2] * np.asarray([s / w, s / h], np.float32)
+    valid = T.keypoint_valid(xy, px[:, 2] > 0.5, (s, s))
+    keypoints = np.concatenate([xy, valid[:, None].astype(np.float32)], 1)
+    return HeldoutFrames(images=images, labels=labels, keypoints=keypoints.astype(np.float32),
+                         frame=np.concatenate(where).astype(np.int32),
+                         files=tuple(t.path for t in tasks), source_hw=(h, w))
+
+
+# ---- prediction -----------------------------------------------------------------------
+
+def grid_of(annotator: AnyAnnotator, image_size: int) -> tuple[int, int]:
+    """(grid side g, patch side p) of an annotator at input size S = g * p; checks they fit."""
+    if isinstance(annotator, OracleAnnotator):
+        p = annotator.patch_size
+        if p < 1 or image_size % p:
+            raise ValueError(f"oracle patch_size {p} does not divide image_size {image_size}")
+        return image_size // p, p
+    g = int(round(math.sqrt(annotator.num_patches)))
+    if g * g != annotator.num_patches or image_size % g:
+        raise ValueError(f"annotator masks cover {annotator.num_patches} patches: not a "
+                         f"square grid dividing image_size {image_size}")
+    return g, image_size // g
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "out"))
+def upsample_argmax(masks: jax.Array, grid: int, out: int) -> jax.Array:
+    """(B, N, g*g) soft patch masks -> (B, S, S) uint8 slot labels: bilinear upsampling with
+    half-pixel centres (= torch `interpolate(mode='bilinear', align_corners=False)`,
+    DINOSAUR's mask resizer), then argmax over N (ties -> lowest slot)."""
+    b, n, _ = masks.shape
+    up = jax.image.resize(masks.reshape(b, n, grid, grid).astype(jnp.float32),
+                          (b, n, out, out), method="bilinear")
+    return jnp.argmax(up, axis=1).astype(jnp.uint8)
+
+
+@dataclasses.dataclass(frozen=True)
+class Predictions:
+    """masks (F, N, K) float32; keypoints (F, 3) float32 [x, y, valid]; pixel_labels
+    (F, S, S) uint8 (argmax of the upsampled masks)."""
+
+    masks: np.ndarray
+    keypoints: np.ndarray
+    pixel_labels: np.ndarray
+
+
+def predict(annotator: AnyAnnotator, frames: HeldoutFrames, batch_size: int = 64, *,
+            progress: bool = False) -> Predictions:
+    """Runs the annotator over the frames in batches of exactly `batch_size` (the last one
+    padded with copies of its last frame and the copies dropped: one compiled shape)."""
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    s = frames.images.shape[1]
+    g, _ = grid_of(annotator, s)
+    n = len(frames)
+    if n == 0:
+        raise ValueError("no held-out frames")
+    masks, kps, pix = [], [], []
+    bar = tqdm(total=n, unit="frame", desc="annotator eval", disable=not progress)
+    try:
+        for lo in range(0, n, batch_size):
+            idx = np.minimum(np.arange(lo, lo + batch_size), n - 1)   # pad: repeat the last
+            keep = min(batch_size, n - lo)
+            if isinstance(annotator, OracleAnnotator):
+                m, k = annotator(frames.labels[idx], frames.keypoints[idx])
+            else:
+                m, k = annotator(jnp.asarray(frames.images[idx]))
+            lab = upsample_argmax(jnp.asarray(m), g, s)
+            m, k, lab = jax.device_get((m, k, lab))
+            masks.append(np.asarray(m, np.float32)[:keep])
+            kps.append(np.asarray(k, np.float32)[:keep])
+            pix.append(np.asarray(lab)[:keep])
+            bar.update(keep)
+    finally:
+        bar.close()
+    return Predictions(np.concatenate(masks), np.concatenate(kps), np.concatenate(pix))
+
+
+# ---- metrics --------------------------------------------------------------------------
+
+def _nanmean(x: np.ndarray) -> float:
+    x = np.asarray(x, np.float64)
+    return float(np.mean(x[~np.isnan(x)])) if np.any(~np.isnan(x)) else float("nan")
+
+
+def score(frames: HeldoutFrames, pred: Predictions, patch_size: int) -> dict[str, Any]:
+    """The metrics of predictions on frames (module docstring); per-frame values under
+    'per_frame'."""
+    n, s = len(frames), frames.images.shape[1]
+    true_px = frames.labels.reshape(n, s * s)
+    pred_px = pred.pixel_labels.reshape(n, s * s)
+    true_patch = sm.labels_to_patches(frames.labels, patch_size)
+    bg = hdf5.SEG_BACKGROUND
+    ari = sm.fg_ari(true_px, pred_px, ignore_label=bg)
+    bo = sm.mbo(true_px, pred_px, ignore_label=bg)
+    ari_p = sm.fg_ari(true_patch, pred.masks, ignore_label=bg)
+    bo_p = sm.mbo(true_patch, pred.masks, ignore_label=bg)
+
+    box = (sm.PAPER_BOX[0] * s / PAPER_SIDE, sm.PAPER_BOX[1] * s / PAPER_SIDE)
+    kp = sm.keypoint_metrics(pred.keypoints[:, :2], pred.keypoints[:, 2] > 0.5,
+                             frames.keypoints[:, :2], frames.keypoints[:, 2] > 0.5,
+                             patch_size, box=box)
+    err = np.linalg.norm(pred.keypoints[:, :2].astype(np.float64)
+                         - frames.keypoints[:, :2], axis=-1)
+    out: dict[str, Any] = {
+        "fg_ari": _nanmean(ari), "mbo": _nanmean(bo),
+        "fg_ari_patch": _nanmean(ari_p), "mbo_patch": _nanmean(bo_p),
+        "frames_with_foreground": int(np.sum(~np.isnan(ari))),
+    }
+    out.update({f"gripper_{k}": v for k, v in kp.items()})
+    out["gripper_mean_px_err_224"] = kp["mean_px_err"] * PAPER_SIDE / s
+    out["per_frame"] = {"frame": frames.frame.tolist(), "fg_ari": ari.tolist(),
+                        "mbo": bo.tolist(), "fg_ari_patch": ari_p.tolist(),
+                        "gripper_px_err": err.tolist()}
+    return out
+
+
+def evaluate_frames(annotator: AnyAnnotator, frames: HeldoutFrames, *, batch_size: int = 64,
+                    progress: bool = False) -> dict[str, Any]:
+    """`evaluate_annotator` on frames already loaded by `load_heldout_frames`."""
+    s = frames.images.shape[1]
+    g, p = grid_of(annotator, s)
+    pred = predict(annotator, frames, batch_size, progress=progress)
+    out = score(frames, pred, p)
+    out.update(annotator=_annotator_name(annotator), n_files=len(frames.files),
+               n_episodes=len({(int(f), int(d)) for f, d, _ in frames.frame}),
+               n_frames=len(frames), image_size=s, patch_size=p, grid=g,
+               n_slots=int(pred.masks.shape[1]), source_hw=list(frames.source_hw))
+    return out
+
+
+def evaluate_annotator(annotator: AnyAnnotator, dataset_dir: str, *,
+                       episodes_per_task: int = 2, frames_per_episode: int = 8,
+                       batch_size: int = 64, image_size: int | None = None,
+                       progress: bool = False) -> dict[str, Any]:
+    """FG-ARI / mBO of the masks and the gripper metrics on held-out frames.
+
+    Args:
+      annotator: an `annotate.Annotator` (e.g. `evaluate.load_annotator(...)`) or an
+        `OracleAnnotator`.
+      dataset_dir: LIBERO-schema HDF5 files with `obs/agentview_seg` and `obs/gripper_px`.
+      episodes_per_task, frames_per_episode: which frames (module docstring).
+      batch_size: frames per annotator call (fixed: the last batch is padded).
+      image_size: the annotator's input side S (its training `model.image_size`); None:
+        the annotator's `image_size` attribute if it has one, else the dataset's resolution.
+      progress: a tqdm bar over the frames.
+
+    Returns a dict: fg_ari, mbo (masks bilinearly upsampled to the S x S labels: DINOSAUR's
+    protocol), fg_ari_patch, mbo_patch (at the patch grid), gripper_* from
+    `keypoint_metrics` (box_iou_0.8 = the paper's 64x32-box-at-224-px measure,
+    detection_rate, mean_px_err [model px], mean_px_err_224, within_patch, same_patch, ...),
+    the sizes and counts used, and 'per_frame' lists.
+    """
+    frames = load_heldout_frames(dataset_dir, image_size or getattr(annotator, "image_size",
+                                                                    None),
+                                 episodes_per_task=episodes_per_task,
+                                 frames_per_episode=frames_per_episode)
+    out = evaluate_frames(annotator, frames, batch_size=batch_size, progress=progress)
+    out.update(dataset=os.path.abspath(dataset_dir), episodes_per_task=episodes_per_task,
+               frames_per_episode=frames_per_episode)
+    return out
+
+
+def _annotator_name(annotator: AnyAnnotator) -> str:
+    return "oracle" if isinstance(annotator, OracleAnnotator) else "model"
+
+
+# ---- pictures -------------------------------------------------------------------------
+
+def _sheet(frames: HeldoutFrames, masks: np.ndarray, keypoints: np.ndarray, patch: int,
+           ncols: int) -> np.ndarray:
+    """viz.annotation_sheet of frames upscaled (nearest, integer factor) to a visible size;
+    the keypoints and the patch side scale with them, the patch masks stay as they are."""
+    s = frames.images.shape[1]
+    f = max(1, -(-OVERLAY_MIN_SIDE // s))
+    images = np.repeat(np.repeat(frames.images, f, axis=1), f, axis=2)
+    kp = keypoints.copy()
+    kp[:, :2] *= f
+    return viz.annotation_sheet(images, masks, kp, patch * f, ncols=ncols)
+
+
+def write_overlays(annotator: AnyAnnotator, dataset_dir: str, out_dir: str, n: int = 8, *,
+                   image_size: int | None = None, batch_size: int = 64, ncols: int = 4,
+                   frames: HeldoutFrames | None = None) -> str:
+    """`overlays.png` under out_dir: n held-out frames (evenly spaced over the evaluation
+    frames, so across tasks) with masks overlaid and the 3x3 agent grid drawn
+    (`viz.annotation_sheet`); top rows the annotator, bottom rows the simulator's labels
+    (oracle masks, true keypoint). Written atomically. Returns the path.
+
+    frames: already loaded held-out frames (else read with the default selection);
+    batch_size: pass the evaluation's to reuse its compiled annotator.
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if frames is None:
+        frames = load_heldout_frames(dataset_dir, image_size or getattr(annotator,
+                                                                        "image_size", None))
+    s = frames.images.shape[1]
+    _, p = grid_of(annotator, s)
+    pick = frames.take(frame_indices(len(frames), n))
+    pred = predict(annotator, pick, batch_size)
+    oracle = OracleAnnotator(n_slots=pred.masks.shape[1], patch_size=p)
+    true_masks, true_kp = oracle(pick.labels, pick.keypoints)
+    top = _sheet(pick, pred.masks, pred.keypoints, p, ncols)
+    bottom = _sheet(pick, true_masks, true_kp, p, ncols)
+    rule = np.full((4, top.shape[1], 3), 96, np.uint8)   # annotator above, labels below
+    path = os.path.join(out_dir, OVERLAYS_FILE)
+    viz.save_png(path, np.concatenate([top, rule, bottom], axis=0))
+    return path
+
+
+# ---- report / CLI ---------------------------------------------------------------------
+
+TABLE_ROWS = (
+    ("FG-ARI (pixels, masks upsampled)", "fg_ari"),
+    ("mBO (pixels)", "mbo"),
+    ("FG-ARI (patch grid)", "fg_ari_patch"),
+    ("mBO (patch grid)", "mbo_patch"),
+    ("gripper box IoU > 0.8 (64x32 @ 224 px)", "gripper_box_iou_0.8"),
+    ("gripper mean box IoU", "gripper_mean_box_iou"),
+    ("gripper detection rate", "gripper_detection_rate"),
+    ("gripper false-positive rate", "gripper_false_positive_rate"),
+    ("gripper mean px error (224 px)", "gripper_mean_px_err_224"),
+    ("gripper mean px error (model px)", "gripper_mean_px_err"),
+    ("gripper within one patch", "gripper_within_patch"),
+    ("gripper same patch", "gripper_same_patch"),
+)
+
+
+def format_table(metrics: dict[str, Any]) -> str:
+    """Markdown table of the headline metrics and the frame counts."""
+    lines = [f"{metrics.get('annotator', 'model')} on {metrics.get('n_frames')} frames "
+             f"({metrics.get('n_episodes')} episodes, {metrics.get('n_files')} task files), "
+             f"{metrics.get('image_size')} px, {metrics.get('grid')}x{metrics.get('grid')} "
+             f"patches, {metrics.get('gripper_n_visible')} with a visible gripper", "",
+             "| metric | value |", "| --- | --- |"]
+    for label, key in TABLE_ROWS:
+        v = metrics.get(key)
+        lines.append(f"| {label} | {'n/a' if v is None or v != v else f'{v:.4f}'} |")
+    return "\n".join(lines)
+
+
+def _json_safe(x: Any) -> Any:
+    """NaN -> None (strict JSON), recursively."""
+    if isinstance(x, float):
+        return None if math.isnan(x) else x
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m oat_jax.annotator_eval",
+                                description=__doc__.split("\n")[0])
+    p.add_argument("--objects", default="", help="objects-stage checkpoint (train.py workdir)")
+    p.add_argument("--gripper", default="", help="gripper-stage checkpoint")
+    p.add_argument("--oracle", action="store_true",
+                   help="score the simulator's labels instead (a harness check)")
+    p.add_argument("--data", required=True, help="held-out dataset directory (or one file)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--episodes_per_task", type=int, default=2)
+    p.add_argument("--frames_per_episode", type=int, default=8)
+    p.add_argument("--batch_size", type=int, default=64)
+    p.add_argument("--n_overlays", type=int, default=8)
+    p.add_argument("--image_size", type=int, default=0,
+                   help="0: the objects checkpoint's model.image_size (oracle without one: "
+                        "the dataset's resolution)")
+    p.add_argument("--patch_size", type=int, default=0,
+                   help="oracle: 0 = the objects checkpoint's, else an 8x8 grid")
+    p.add_argument("--n_slots", type=int, default=0,
+                   help="oracle: 0 = the objects checkpoint's, else 7")
+    p.add_argument("--progress", type=int, default=1)
+    return p.parse_args(argv)
+
+
+def _checkpoint_model(path: str) -> dict:
+    from oat_jax import checkpoint as ckpt_lib
+    return dict(ckpt_lib.load_meta(path).get("config", {}).get("model", {}))
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    model = _checkpoint_model(args.objects) if args.objects else {}
+    image_size = args.image_size or model.get("image_size") or None
+    if args.oracle:
+        if image_size is None:
+            image_size = load_heldout_frames(args.data, None, episodes_per_task=1,
+                                             frames_per_episode=1).images.shape[1]
+        annotator: AnyAnnotator = OracleAnnotator(
+            n_slots=args.n_slots or model.get("n_slots") or 7,
+            patch_size=args.patch_size or model.get("patch_size") or image_size // 8)
+    else:
+        if not (args.objects and args.gripper):
+            raise SystemExit("pass --objects and --gripper checkpoints (or --oracle)")
+        from oat_jax.evaluate import load_annotator
+        annotator = load_annotator(args.objects, args.gripper)
+    frames = load_heldout_frames(args.data, image_size, episodes_per_task=args.episodes_per_task,
+                                 frames_per_episode=args.frames_per_episode)
+    metrics = evaluate_frames(annotator, frames, batch_size=args.batch_size,
+                              progress=bool(args.progress))
+    metrics.update(dataset=os.path.abspath(args.data), episodes_per_task=args.episodes_per_task,
+                   frames_per_episode=args.frames_per_episode,
+                   checkpoints={"objects": args.objects or None, "gripper": args.gripper or None})
+    metrics["overlays"] = write_overlays(annotator, args.data, args.out, args.n_overlays,
+                                         batch_size=args.batch_size, frames=frames)
+    fileio.write_json(os.path.join(args.out, METRICS_FILE), _json_safe(metrics))
+    print(format_table(metrics))
+    print(f"wrote {os.path.join(args.out, METRICS_FILE)} and {metrics['overlays']}")
+    return metrics
+
+
+__all__ = ["OracleAnnotator", "HeldoutFrames", "frame_indices", "load_heldout_frames",
+           "grid_of", "upsample_argmax", "Predictions", "predict", "score",
+           "evaluate_frames", "evaluate_annotator", "write_overlays", "format_table", "main",
+           "METRICS_FILE",
+           "OVERLAYS_FILE"]
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
