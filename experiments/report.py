@@ -1,0 +1,438 @@
+"""Report of a `sim_claims.py` experiment: curves, the paper-format table, the wall-time ratio.
+
+    python experiments/report.py --results=runs/claims [--out=runs/claims/report] \
+        [--baseline=patches] [--image_prefix=results/]
+
+Reads `<results>/results.jsonl` (one row per run and checkpoint step) and each run's
+`<results>/runs/<run>/metrics.jsonl` and `config.json`, and writes under --out:
+
+  accuracy_vs_wall.png   training action-token accuracy against training wall time, one
+                         line per variant, mean ± std over seeds (a band when > 1 seed)
+  accuracy_vs_steps.png  the same against steps
+  success_vs_steps.png   eval success against steps, one panel per suite + the average
+  summary.json           every number below
+  results.md             the fragment for docs/results.md
+
+Definitions:
+- Training wall time at a logged step: the sum over the logged intervals up to it of
+  interval steps / `steps_per_s`, i.e. time spent in training steps (host syncs, input
+  waits and checkpoint saves included; start-up and compile not; a resumed run counts the
+  intervals of the attempt that reached each step). Seeds are averaged at equal steps.
+- Success of a variant (the table): at its last checkpoint evaluated for all its seeds;
+  per suite the mean of its tasks' rates (LIBERO's convention). ± is the binomial SE over
+  episodes (`evaluate.summarize`: sqrt(sum_i se_i^2) / tasks) with one seed, the SE over
+  seeds (sample std / sqrt(seeds)) with several.
+- Time to the baseline's accuracy (the issue's goal: <= 1 / 2.5 of the baseline's wall
+  time): target = the baseline's final action-token accuracy (the last point of its
+  seed-mean curve: the seed mean at the last step all its seeds logged); a variant's time
+  = the first wall time where its seed-mean curve reaches the target, linearly
+  interpolated between logged points; ratio = that time / the baseline's total training
+  wall time (the same curve's last point).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import shlex
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+from oat_jax import fileio  # noqa: E402
+from oat_jax.train.metrics import JSONL, read_jsonl  # noqa: E402
+
+ACCURACY = "action_accuracy"
+GOAL_RATIO = 1 / 2.5
+SUITE_ORDER = ("spatial", "object", "goal", "long")     # oat_jax.sim.tasks.SUITES
+# The paper's ablation order first; anything else after, in order of appearance.
+VARIANT_ORDER = ("patches", "single", "objects_only", "attnpool", "oat", "grid5", "slots15")
+AVERAGE = "average"
+
+
+# ============================================================================ inputs
+def training_curve(rows: Sequence[dict]) -> dict[str, np.ndarray]:
+    """{'step', 'wall_s', 'accuracy'} (n,) of one run's metrics.jsonl rows.
+
+    A row with `compile_s` marks a (re)start of train.py at its step, where the next interval
+    begins (rows of a killed attempt beyond the resume step were dropped by the writer)."""
+    step, wall, acc = [], [], []
+    t, prev = 0.0, 0
+    for r in rows:
+        if "compile_s" in r:
+            prev = int(r["step"])
+            continue
+        if ACCURACY not in r or not r.get("steps_per_s"):
+            continue
+        n = int(r["step"]) - prev
+        if n <= 0:
+            continue
+        t += n / float(r["steps_per_s"])
+        prev = int(r["step"])
+        step.append(prev)
+        wall.append(t)
+        acc.append(float(r[ACCURACY]))
+    return {"step": np.asarray(step, np.int64), "wall_s": np.asarray(wall, np.float64),
+            "accuracy": np.asarray(acc, np.float64)}
+
+
+@dataclasses.dataclass
+class RunData:
+    name: str
+    variant: str
+    seed: int
+    curve: dict[str, np.ndarray]
+    samples_per_s: float | None           # mean over logged intervals
+    visual_tokens: int | None             # tokens per sample - text tokens (from the logs)
+    evals: dict[int, dict]                # step -> results.jsonl row
+
+
+def _split_name(name: str) -> tuple[str, int]:
+    variant, _, seed = name.rpartition("-s")
+    return (variant, int(seed)) if variant and seed.isdigit() else (name, 0)
+
+
+def _visual_tokens(rows: Sequence[dict], config: dict) -> int | None:
+    """tokens_per_s / samples_per_s = text row length + visual tokens (train/loop.py)."""
+    max_len = config.get("tokenizer", {}).get("max_len")
+    r = next((r for r in rows if r.get("samples_per_s") and r.get("tokens_per_s")), None)
+    if r is None or not max_len:
+        return None
+    return int(round(r["tokens_per_s"] / r["samples_per_s"])) - int(max_len)
+
+
+def load_runs(results_dir: str) -> dict[str, RunData]:
+    """Every run with eval rows or a metrics file, by name."""
+    rows = read_jsonl(os.path.join(results_dir, "results.jsonl"))
+    runs_dir = os.path.join(results_dir, "runs")
+    names = list(dict.fromkeys([r["run"] for r in rows] + sorted(
+        d for d in (os.listdir(runs_dir) if os.path.isdir(runs_dir) else [])
+        if os.path.exists(os.path.join(runs_dir, d, JSONL)))))
+    out = {}
+    for name in names:
+        mine = [r for r in rows if r["run"] == name]
+        variant, seed = ((mine[0]["variant"], int(mine[0]["seed"])) if mine
+                         else _split_name(name))
+        metrics = read_jsonl(os.path.join(runs_dir, name, JSONL))
+        config = {}
+        cpath = os.path.join(runs_dir, name, "config.json")
+        if os.path.exists(cpath):
+            with open(cpath) as f:
+                config = json.load(f)
+        sps = [r["samples_per_s"] for r in metrics if r.get("samples_per_s")]
+        out[name] = RunData(name, variant, seed, training_curve(metrics),
+                            float(np.mean(sps)) if sps else None,
+                            _visual_tokens(metrics, config),
+                            {int(r["step"]): r for r in mine})   # a repeated step: the last
+    return out
+
+
+def order_variants(variants: Sequence[str]) -> list[str]:
+    seen = list(dict.fromkeys(variants))
+    known = [v for v in VARIANT_ORDER if v in seen]
+    return known + [v for v in seen if v not in known]
+
+
+# ============================================================================ numbers
+def mean_curve(curves: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Seed mean at the steps every seed logged: step, wall_s (mean), accuracy (mean),
+    accuracy_std (sample std; 0 with one seed), n (seeds)."""
+    steps = None
+    for c in curves:
+        steps = set(c["step"].tolist()) if steps is None else steps & set(c["step"].tolist())
+    steps = np.asarray(sorted(steps or ()), np.int64)
+    at = []
+    for c in curves:
+        index = {s: i for i, s in enumerate(c["step"].tolist())}
+        rows = [index[s] for s in steps.tolist()]
+        at.append({k: c[k][rows] for k in ("wall_s", "accuracy")})
+    acc = np.stack([a["accuracy"] for a in at]) if at else np.zeros((0, 0))
+    n = len(curves)
+    return {"step": steps,
+            "wall_s": np.mean([a["wall_s"] for a in at], axis=0) if n else np.zeros(0),
+            "accuracy": acc.mean(0) if n else np.zeros(0),
+            "accuracy_std": acc.std(0, ddof=1) if n > 1 else np.zeros(len(steps)),
+            "n": n}
+
+
+def time_to_reach(wall: np.ndarray, acc: np.ndarray, target: float) -> float | None:
+    """First wall time where the piecewise-linear curve (wall, acc) reaches `target`; None
+    if it never does. At the first point already: that point's time."""
+    hits = np.nonzero(acc >= target)[0]
+    if not len(hits):
+        return None
+    i = int(hits[0])
+    if i == 0:
+        return float(wall[0])
+    a0, a1, w0, w1 = acc[i - 1], acc[i], wall[i - 1], wall[i]
+    return float(w0 + (target - a0) / (a1 - a0) * (w1 - w0))
+
+
+def mean_se(rates: Sequence[float], ses: Sequence[float]) -> tuple[float, float]:
+    """(mean, SE): one seed -> its binomial SE; several -> sample std / sqrt(seeds)."""
+    rates = np.asarray(rates, np.float64)
+    if len(rates) == 1:
+        return float(rates[0]), float(ses[0])
+    return float(rates.mean()), float(rates.std(ddof=1) / math.sqrt(len(rates)))
+
+
+def _suite_stats(rows: Sequence[dict], suite: str) -> tuple[float, float] | None:
+    got = [r["overall"] if suite == AVERAGE else r["suites"].get(suite) for r in rows]
+    if any(g is None for g in got):
+        return None
+    return mean_se([g["success_rate"] for g in got], [g["se"] for g in got])
+
+
+def success_summary(runs: Sequence[RunData], suites: Sequence[str]) -> dict:
+    """One variant's table row (its last step evaluated for every seed) and curves."""
+    common = None
+    for r in runs:
+        common = set(r.evals) if common is None else common & set(r.evals)
+    steps = sorted(common or ())
+    curves = {}
+    for s in list(suites) + [AVERAGE]:
+        pts = [(step, _suite_stats([r.evals[step] for r in runs], s)) for step in steps]
+        pts = [(step, v) for step, v in pts if v is not None]
+        curves[s] = {"step": [p[0] for p in pts], "mean": [p[1][0] for p in pts],
+                     "se": [p[1][1] for p in pts]}
+    if not steps:
+        return {"step": None, "seeds": len(runs), "table": {}, "curves": curves}
+    final = steps[-1]
+    table = {}
+    for s in list(suites) + [AVERAGE]:
+        v = _suite_stats([r.evals[final] for r in runs], s)
+        if v is not None:
+            table[s] = {"mean": v[0], "se": v[1]}
+    return {"step": final, "seeds": len(runs), "table": table, "curves": curves}
+
+
+def summarize(runs: dict[str, RunData], baseline: str = "patches",
+              goal_ratio: float = GOAL_RATIO) -> dict:
+    variants = order_variants([r.variant for r in runs.values()])
+    by_variant = {v: sorted((r for r in runs.values() if r.variant == v), key=lambda r: r.seed)
+                  for v in variants}
+    suites = [s for s in SUITE_ORDER if any(s in e["suites"] for r in runs.values()
+                                            for e in r.evals.values())]
+    suites += sorted({s for r in runs.values() for e in r.evals.values() for s in e["suites"]}
+                     - set(suites))
+    accuracy, success, training = {}, {}, {}
+    for v, rs in by_variant.items():
+        with_curve = [r for r in rs if len(r.curve["step"])]
+        if with_curve:
+            m = mean_curve([r.curve for r in with_curve])
+            accuracy[v] = {k: (x.tolist() if isinstance(x, np.ndarray) else x)
+                           for k, x in m.items()}
+            accuracy[v]["final_accuracy"] = float(np.mean([r.curve["accuracy"][-1]
+                                                           for r in with_curve]))
+            accuracy[v]["final_wall_s"] = float(np.mean([r.curve["wall_s"][-1]
+                                                         for r in with_curve]))
+            accuracy[v]["final_step"] = int(min(r.curve["step"][-1] for r in with_curve))
+        success[v] = success_summary(rs, suites)
+        sps = [r.samples_per_s for r in rs if r.samples_per_s]
+        toks = {r.visual_tokens for r in rs if r.visual_tokens is not None}
+        training[v] = {"seeds": [r.seed for r in rs],
+                       "samples_per_s": float(np.mean(sps)) if sps else None,
+                       "visual_tokens": toks.pop() if len(toks) == 1 else None}
+
+    ratio: dict[str, Any] = {"baseline": baseline, "goal_ratio": goal_ratio}
+    if baseline in accuracy:
+        b = accuracy[baseline]
+        # Target and baseline time from the seed-mean curve's last point (= the seed means
+        # of each seed's last interval when the seeds logged the same steps).
+        target, total = b["accuracy"][-1], b["wall_s"][-1]
+        ratio.update(target_accuracy=target, baseline_wall_s=total, variants={})
+        for v, a in accuracy.items():
+            t = time_to_reach(np.asarray(a["wall_s"]), np.asarray(a["accuracy"]), target)
+            r = None if t is None or total <= 0 else t / total
+            ratio["variants"][v] = {"time_s": t, "ratio": r,
+                                    "meets_goal": None if r is None else bool(r <= goal_ratio),
+                                    "wall_s": a["wall_s"][-1]}
+    devices = sorted({e["timing"]["device_kind"] for r in runs.values()
+                      for e in r.evals.values() if "timing" in e})
+    evals = [e.get("eval") for r in runs.values() for e in r.evals.values() if e.get("eval")]
+    return {"variants": variants, "suites": suites, "accuracy": accuracy, "success": success,
+            "training": training, "time_to_baseline": ratio, "devices": devices,
+            "eval": evals[0] if evals else None,
+            "runs": {n: {"variant": r.variant, "seed": r.seed,
+                         "steps_logged": int(r.curve["step"][-1]) if len(r.curve["step"]) else 0,
+                         "evaluated_steps": sorted(r.evals)} for n, r in runs.items()}}
+
+
+# ============================================================================ outputs
+def _colors(variants: Sequence[str]) -> dict[str, Any]:
+    import matplotlib
+    cmap = matplotlib.colormaps["tab10"]
+    return {v: cmap(i % 10) for i, v in enumerate(variants)}
+
+
+def _save(fig, path: str) -> None:
+    import matplotlib.pyplot as plt
+    with fileio.atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+
+
+def plot_accuracy(summary: dict, x: str, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = _colors(summary["variants"])
+    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    for v, a in summary["accuracy"].items():
+        xs, m, sd = (np.asarray(a[k]) for k in (x, "accuracy", "accuracy_std"))
+        ax.plot(xs, m, color=colors[v], lw=1.5, label=f"{v} ({a['n']} seed{'s' * (a['n'] > 1)})")
+        if a["n"] > 1:
+            ax.fill_between(xs, m - sd, m + sd, color=colors[v], alpha=0.2, lw=0)
+    r = summary["time_to_baseline"]
+    if "target_accuracy" in r:
+        ax.axhline(r["target_accuracy"], color="gray", ls="--", lw=0.8,
+                   label=f"{r['baseline']} final ({r['target_accuracy']:.3f})")
+    ax.set_xlabel("training wall time (s)" if x == "wall_s" else "step")
+    ax.set_ylabel("action-token accuracy (train)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_success(summary: dict, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = list(summary["suites"]) + [AVERAGE]
+    colors = _colors(summary["variants"])
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.2), squeeze=False)
+    for ax, s in zip(axes[0], panels):
+        for v, succ in summary["success"].items():
+            c = succ["curves"].get(s)
+            if not c or not c["step"]:
+                continue
+            st, m, se = (np.asarray(c[k], np.float64) for k in ("step", "mean", "se"))
+            ax.errorbar(st, m, yerr=se, color=colors[v], marker="o", ms=3, lw=1.3, capsize=2,
+                        label=v)
+        ax.set_title(s)
+        ax.set_xlabel("step")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("success rate")
+    if axes[0][-1].get_legend_handles_labels()[0]:
+        axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def _pct(mean: float, se: float) -> str:
+    return f"{100 * mean:.1f} ± {100 * se:.1f}"
+
+
+def _fmt(x: float | None, spec: str) -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> str:
+    """The docs/results.md fragment."""
+    spec = (experiment or {}).get("spec", {})
+    ev = summary.get("eval") or spec.get("eval") or {}
+    suites = summary["suites"]
+    lines = ["## MJX suites: Oat vs patches (issue #9)", ""]
+    if spec:
+        lines.append(f"Config `{spec.get('config')}`, {spec.get('steps')} steps, evaluated "
+                     f"every {spec.get('eval_every')} steps; overrides "
+                     f"`{' '.join(f'{k}={v}' for k, v in spec.get('set', {}).items())}`.")
+    if ev:
+        lines.append(f"Eval: {len(ev.get('tasks', []))} tasks x {ev.get('episodes_per_task')} "
+                     f"episodes per task (fixed init states, init seed {ev.get('init_seed')}), "
+                     f"max steps {ev.get('max_steps') or 'horizon'}. Card: "
+                     f"{', '.join(summary['devices']) or 'unknown'}.")
+    lines += ["", "Success rate (%), mean ± SE (binomial over episodes with one seed, over "
+              "seeds with several), at each variant's last checkpoint:", ""]
+    head = ["Method", "visual tokens", "seeds", "step"] + [s.capitalize() for s in suites] + \
+        ["Average"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for v in summary["variants"]:
+        s, t = summary["success"][v], summary["training"][v]
+        cells = [v, _fmt(t["visual_tokens"], "d"), str(s["seeds"]), _fmt(s["step"], "d")]
+        for col in list(suites) + [AVERAGE]:
+            x = s["table"].get(col)
+            cells.append("-" if x is None else _pct(x["mean"], x["se"]))
+        lines.append("| " + " | ".join(cells) + " |")
+    r = summary["time_to_baseline"]
+    lines.append("")
+    if "target_accuracy" in r:
+        lines += [f"Training wall time to reach `{r['baseline']}`'s final action-token accuracy "
+                  f"({r['target_accuracy']:.3f}, reached by `{r['baseline']}` after "
+                  f"{r['baseline_wall_s']:.1f} s); goal: ratio <= {r['goal_ratio']:.2f}:", "",
+                  "| Method | samples/s | training wall (s) | time to target (s) | ratio | goal |",
+                  "|---|---|---|---|---|---|"]
+        for v, x in r["variants"].items():
+            goal = "-" if x["meets_goal"] is None else ("met" if x["meets_goal"] else "missed")
+            if x["time_s"] is None:
+                goal = "not reached"
+            if v == r["baseline"]:
+                goal = "(baseline)"
+            lines.append(f"| {v} | {_fmt(summary['training'][v]['samples_per_s'], '.1f')} | "
+                         f"{x['wall_s']:.1f} | {_fmt(x['time_s'], '.1f')} | "
+                         f"{_fmt(x['ratio'], '.3f')} | {goal} |")
+    else:
+        lines.append(f"No `{r['baseline']}` run: no wall-time ratio.")
+    lines += ["", f"![action-token accuracy vs wall time]({image_prefix}accuracy_vs_wall.png)",
+              f"![action-token accuracy vs steps]({image_prefix}accuracy_vs_steps.png)",
+              f"![success vs steps]({image_prefix}success_vs_steps.png)", ""]
+    calls = (experiment or {}).get("calls", [])
+    if calls:
+        lines += ["Commands:", "", "```"] + [shlex.join(c["argv"]) for c in calls] + ["```", ""]
+    return "\n".join(lines)
+
+
+def write_report(results_dir: str, out_dir: str, *, baseline: str = "patches",
+                 goal_ratio: float = GOAL_RATIO, image_prefix: str = "") -> dict:
+    """Writes the plots, summary.json and results.md under `out_dir`; returns the summary."""
+    runs = load_runs(results_dir)
+    if not runs:
+        raise FileNotFoundError(f"no runs under {results_dir} (results.jsonl / runs/*/{JSONL})")
+    summary = summarize(runs, baseline, goal_ratio)
+    experiment = None
+    epath = os.path.join(results_dir, "experiment.json")
+    if os.path.exists(epath):
+        with open(epath) as f:
+            experiment = json.load(f)
+    os.makedirs(out_dir, exist_ok=True)
+    plot_accuracy(summary, "wall_s", os.path.join(out_dir, "accuracy_vs_wall.png"))
+    plot_accuracy(summary, "step", os.path.join(out_dir, "accuracy_vs_steps.png"))
+    plot_success(summary, os.path.join(out_dir, "success_vs_steps.png"))
+    fileio.write_json(os.path.join(out_dir, "summary.json"), summary)
+    fileio.write_text(os.path.join(out_dir, "results.md"),
+                      markdown(summary, experiment, image_prefix))
+    return summary
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(prog="python experiments/report.py",
+                                description=__doc__.split("\n")[0])
+    p.add_argument("--results", required=True, help="the --out of sim_claims.py")
+    p.add_argument("--out", default="", help="default <results>/report")
+    p.add_argument("--baseline", default="patches")
+    p.add_argument("--goal_ratio", type=float, default=GOAL_RATIO)
+    p.add_argument("--image_prefix", default="", help="prefix of the image links in results.md")
+    a = p.parse_args(argv)
+    out = a.out or os.path.join(a.results, "report")
+    summary = write_report(a.results, out, baseline=a.baseline, goal_ratio=a.goal_ratio,
+                           image_prefix=a.image_prefix)
+    with open(os.path.join(out, "results.md")) as f:
+        print(f.read())
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,271 @@
+"""experiments/sim_claims.py (the issue #9 driver) and experiments/report.py.
+
+- The report's numbers on hand-made runs: training wall time rebuilt from `steps_per_s`
+  across a resume, the seed-mean curve and its std, the time-to-baseline-accuracy ratio
+  (hand-computed crossing), the success table (binomial SE with one seed, SE over seeds with
+  two, at the last step every seed has), visual tokens from the logged throughputs.
+- The driver's validation and plan (no subprocess).
+- End to end on CPU (slow, ~80 s): configs/tiny.py on data/sim_tiny, two variants trained by
+  train.py subprocesses, every checkpoint evaluated with one compiled rollout per run; the
+  rows and the report equal values recomputed here from the raw report.json / metrics.jsonl;
+  a second call adds nothing; a call over budget skips its run and says so; pruning keeps
+  the newest checkpoint; another experiment in the same directory is refused.
+"""
+
+import json
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+from experiments import report, sim_claims  # noqa: E402
+
+
+def _write_jsonl(path, rows):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as f:
+        f.writelines(json.dumps(r) + "\n" for r in rows)
+
+
+def _metrics(points, restart_at=()):
+    """metrics.jsonl rows: a compile row at step 0 (and at each `restart_at` step, as a
+    resumed train.py writes), then (step, steps_per_s, accuracy) rows; tokens_per_s /
+    samples_per_s = 100 (40 text + 60 visual tokens, overridden per run by the caller)."""
+    rows = [{"step": 0, "compile_s": 3.0}]
+    for step, sps, acc in points:
+        rows.append({"step": step, "action_accuracy": acc, "loss": 1.0, "steps_per_s": sps,
+                     "samples_per_s": 4.0 * sps, "tokens_per_s": 4.0 * sps * 100})
+        if step in restart_at:
+            rows.append({"step": step, "compile_s": 2.0})
+    return rows
+
+
+def _row(run, variant, seed, step, suites):
+    """A results.jsonl row; suites: {name: (rate, se)}; 'average' is the overall entry."""
+    entry = lambda rate, se: {"success_rate": rate, "se": se, "successes": 0, "episodes": 10,
+                              "tasks": 1}
+    avg = suites.pop("average")
+    return {"run": run, "variant": variant, "seed": seed, "step": step, "train_steps": 40,
+            "eval": {"tasks": ["spatial/0", "object/0"], "episodes_per_task": 10},
+            "suites": {s: entry(*v) for s, v in suites.items()}, "overall": entry(*avg),
+            "timing": {"device_kind": "hand-made"}}
+
+
+@pytest.fixture()
+def handmade(tmp_path):
+    runs = tmp_path / "runs"
+    # patches: 10 steps per row at 1, 2, 1 steps/s, killed after step 30 and resumed there,
+    # then 10 steps at 0.5 steps/s: wall 10, 15, 25, 45 s.
+    _write_jsonl(str(runs / "patches-s0" / "metrics.jsonl"),
+                 _metrics([(10, 1.0, 0.2), (20, 2.0, 0.5), (30, 1.0, 0.7), (40, 0.5, 0.8)],
+                          restart_at=(30,)))
+    _write_jsonl(str(runs / "oat-s0" / "metrics.jsonl"),
+                 _metrics([(10, 2.0, 0.6), (20, 2.0, 0.9), (30, 2.0, 0.95), (40, 2.0, 0.97)]))
+    _write_jsonl(str(runs / "oat-s1" / "metrics.jsonl"),
+                 _metrics([(10, 1.0, 0.4), (20, 1.0, 0.9), (30, 1.0, 0.95), (40, 1.0, 0.99)]))
+    for name, visual in (("patches-s0", 60), ("oat-s0", 16), ("oat-s1", 16)):
+        # the rows say 100 tokens per sample; the text row is 100 - visual long
+        with open(runs / name / "config.json", "w") as f:
+            json.dump({"tokenizer": {"max_len": 100 - visual}}, f)
+    rows = [
+        _row("patches-s0", "patches", 0, 20, {"spatial": (0.3, 0.05), "object": (0.2, 0.04),
+                                              "average": (0.25, 0.032)}),
+        _row("patches-s0", "patches", 0, 40, {"spatial": (0.5, 0.05), "object": (0.4, 0.06),
+                                              "average": (0.45, 0.039)}),
+        _row("oat-s0", "oat", 0, 20, {"spatial": (0.6, 0.05), "object": (0.5, 0.05),
+                                      "average": (0.55, 0.035)}),
+        _row("oat-s0", "oat", 0, 40, {"spatial": (0.9, 0.03), "object": (0.7, 0.05),
+                                      "average": (0.8, 0.03)}),
+        _row("oat-s1", "oat", 1, 20, {"spatial": (0.4, 0.05), "object": (0.7, 0.05),
+                                      "average": (0.55, 0.035)}),   # seed 1: no step 40 yet
+    ]
+    _write_jsonl(str(tmp_path / "results.jsonl"), rows)
+    return tmp_path, rows
+
+
+def test_report_numbers_on_handmade_runs(handmade):
+    root, rows = handmade
+    s = report.write_report(str(root), str(root / "report"))
+
+    curve = report.training_curve(report.read_jsonl(str(root / "runs/patches-s0/metrics.jsonl")))
+    np.testing.assert_allclose(curve["wall_s"], [10 / 1, 10 / 1 + 10 / 2,
+                                                 10 / 1 + 10 / 2 + 10 / 1,
+                                                 10 / 1 + 10 / 2 + 10 / 1 + 10 / 0.5])
+    np.testing.assert_array_equal(curve["step"], [10, 20, 30, 40])
+
+    oat = s["accuracy"]["oat"]
+    np.testing.assert_allclose(oat["wall_s"], [(5 + 10) / 2, (10 + 20) / 2, (15 + 30) / 2,
+                                               (20 + 40) / 2])
+    np.testing.assert_allclose(oat["accuracy"], [0.5, 0.9, 0.95, 0.98])
+    np.testing.assert_allclose(oat["accuracy_std"][0], np.std([0.6, 0.4], ddof=1))
+    assert s["accuracy"]["patches"]["accuracy_std"] == [0.0] * 4
+
+    # Target: patches' final 0.8 after 45 s. Oat's seed mean crosses it between
+    # (7.5 s, 0.5) and (15 s, 0.9): 7.5 + (0.8 - 0.5) / (0.9 - 0.5) * 7.5 = 13.125 s.
+    r = s["time_to_baseline"]
+    assert r["target_accuracy"] == pytest.approx(0.8)
+    assert r["baseline_wall_s"] == pytest.approx(45.0)
+    assert r["variants"]["oat"]["time_s"] == pytest.approx(13.125)
+    assert r["variants"]["oat"]["ratio"] == pytest.approx(13.125 / 45.0)
+    assert r["variants"]["oat"]["meets_goal"] is True          # 0.29 <= 1 / 2.5
+    assert r["variants"]["patches"]["ratio"] == pytest.approx(1.0)
+    assert r["variants"]["patches"]["meets_goal"] is False
+
+    # Success: patches (1 seed) at step 40 with its binomial SE; oat at step 20, the last
+    # step both seeds have, mean and SE over the two seeds.
+    by = {(x["run"], x["step"]): x for x in rows}
+    pt, ot = s["success"]["patches"], s["success"]["oat"]
+    assert (pt["step"], ot["step"]) == (40, 20)
+    for suite in ("spatial", "object", "average"):
+        get = (lambda x: x["overall"]) if suite == "average" else (lambda x: x["suites"][suite])
+        p = get(by[("patches-s0", 40)])
+        assert pt["table"][suite]["mean"] == pytest.approx(p["success_rate"])
+        assert pt["table"][suite]["se"] == pytest.approx(p["se"])
+        rates = np.array([get(by[("oat-s0", 20)])["success_rate"],
+                          get(by[("oat-s1", 20)])["success_rate"]])
+        assert ot["table"][suite]["mean"] == pytest.approx(rates.mean())
+        assert ot["table"][suite]["se"] == pytest.approx(rates.std(ddof=1) / math.sqrt(2))
+    assert pt["curves"]["spatial"]["mean"] == [0.3, 0.5]
+    assert s["training"]["patches"]["visual_tokens"] == 60
+    assert s["training"]["oat"]["visual_tokens"] == 16
+
+    md = (root / "report" / "results.md").read_text()
+    assert "| Method | visual tokens | seeds | step | Spatial | Object | Average |" in md
+    assert "| patches | 60 | 1 | 40 | 50.0 ± 5.0 | 40.0 ± 6.0 | 45.0 ± 3.9 |" in md
+    assert "| oat | 16 | 2 | 20 | 50.0 ± 10.0 | 60.0 ± 10.0 | 55.0 ± 0.0 |" in md
+    assert f"| {13.125:.1f} | {13.125 / 45:.3f} | met |" in md
+    for png in ("accuracy_vs_wall.png", "accuracy_vs_steps.png", "success_vs_steps.png"):
+        assert (root / "report" / png).read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((root / "report" / "summary.json").read_text())["variants"] == [
+        "patches", "oat"]
+
+
+def test_driver_validates_before_running(tmp_path, capsys):
+    assert sim_claims.checkpoint_steps(10, 4) == [4, 8, 10]
+    assert sim_claims.checkpoint_steps(4, 2) == [2, 4]
+    base = ["--config=configs/tiny.py", "--seeds=0,1", "--steps=10", "--eval_every=4",
+            f"--out={tmp_path / 'x'}", "--tasks=spatial/0"]
+    assert sim_claims.main(base + ["--variants=patches,oat", "--dry_run",
+                                   "--set", "train.batch_size=4"]) == {}
+    lines = capsys.readouterr().out.splitlines()
+    cmds = [line for line in lines if "train.py" in line]
+    assert len(cmds) == 4                                   # seeds outer, variants inner
+    assert "configs/tiny.py:patches " in cmds[0] and "--workdir=" + str(
+        tmp_path / "x" / "runs" / "patches-s0") in cmds[0]
+    assert "configs/tiny.py " in cmds[1] and "--config.seed=1" in cmds[3]
+    for c in cmds:   # every checkpoint 4, 8, 10 is kept for the evals
+        assert "--config.train.keep=3" in c and "--config.train.batch_size=4" in c
+    assert not os.path.exists(tmp_path / "x")               # a dry run writes nothing
+    for bad, says in ((["--variants=nope"], "unknown config variant"),
+                      (["--variants=oat", "--set", "train.steps=3"], "--steps"),
+                      (["--variants=oat", "--set", "train.nokey=3"], "nokey"),
+                      (["--variants=oat", "--set", "train.batch_size=x"], "batch_size")):
+        with pytest.raises(SystemExit, match=says):
+            sim_claims.main(base + bad + ["--dry_run"])
+
+
+def _recomputed_suite_rates(report_json: dict) -> dict[str, float]:
+    """Mean over each suite's tasks of successes / episodes, from the per-episode record."""
+    by_suite: dict[str, list[float]] = {}
+    for t in report_json["tasks"].values():
+        ok = t["success_by_episode"]
+        by_suite.setdefault(t["suite"], []).append(sum(ok) / len(ok))
+    return {s: float(np.mean(v)) for s, v in by_suite.items()}
+
+
+@pytest.mark.slow
+def test_driver_end_to_end_two_variants_resumable(tmp_path, monkeypatch):
+    # unoptimised XLA for the subprocesses: their compiles dominate on 2 cores
+    fast = " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + fast)
+    out = tmp_path / "claims"
+    args = ["--config=configs/tiny.py", "--variants=patches,oat", "--seeds=0", "--steps=4",
+            "--eval_every=2", "--episodes_per_task=1", "--tasks=spatial/0,spatial/1",
+            "--max_eval_steps=3", f"--out={out}", "--set", "train.batch_size=4",
+            "--set", "train.warmup=1", "--set", "train.log_every=1",
+            "--set", "train.compile_fast=True", "--set", "data.read_threads=1"]
+    status = sim_claims.main(args)
+    assert status["complete"] and not status["failed"] and not status["skipped"]
+    for name in ("patches-s0", "oat-s0"):
+        assert status["runs"][name]["train"] == "trained"
+        assert status["runs"][name]["evaluated"] == [2, 4]
+        assert sim_claims.saved_steps(str(out / "runs" / name)) == [2, 4]   # all kept
+
+    rows = report.read_jsonl(str(out / "results.jsonl"))
+    assert sorted((r["run"], r["step"]) for r in rows) == [
+        ("oat-s0", 2), ("oat-s0", 4), ("patches-s0", 2), ("patches-s0", 4)]
+    for r in rows:
+        with open(out / r["report"]) as f:
+            raw = json.load(f)
+        assert raw["step"] == r["step"] and raw["checkpoint"].endswith(r["run"])
+        rates = _recomputed_suite_rates(raw)
+        assert r["suites"]["spatial"]["success_rate"] == pytest.approx(rates["spatial"])
+        assert r["overall"]["episodes"] == 2 and len(raw["tasks"]) == 2
+    # one compiled rollout per run: the second checkpoint's eval compiled nothing
+    assert all((r["timing"]["compile_s"] > 0) == (r["step"] == 2) for r in rows)
+
+    s = json.loads((out / "report" / "summary.json").read_text())
+    by = {(r["run"], r["step"]): r for r in rows}
+    for v in ("patches", "oat"):
+        assert s["success"][v]["step"] == 4
+        assert s["success"][v]["table"]["spatial"]["mean"] == pytest.approx(
+            by[(f"{v}-s0", 4)]["suites"]["spatial"]["success_rate"])
+        assert s["success"][v]["table"]["spatial"]["se"] == pytest.approx(
+            by[(f"{v}-s0", 4)]["suites"]["spatial"]["se"])
+    # accuracy curves and the ratio, from the raw metrics (log_every=1: one step per row)
+    curves = {}
+    for v in ("patches", "oat"):
+        m = [x for x in report.read_jsonl(str(out / "runs" / f"{v}-s0" / "metrics.jsonl"))
+             if "action_accuracy" in x]
+        assert [x["step"] for x in m] == [1, 2, 3, 4]
+        curves[v] = (np.cumsum([1.0 / x["steps_per_s"] for x in m]),
+                     np.array([x["action_accuracy"] for x in m]))
+        np.testing.assert_allclose(s["accuracy"][v]["wall_s"], curves[v][0])
+        np.testing.assert_allclose(s["accuracy"][v]["accuracy"], curves[v][1])
+    target, total = curves["patches"][1][-1], curves["patches"][0][-1]
+    wall, acc = curves["oat"]
+    hit = np.nonzero(acc >= target)[0]
+    if not len(hit):   # 4 steps learn little: oat may stay below patches' final accuracy
+        assert s["time_to_baseline"]["variants"]["oat"]["ratio"] is None
+    else:
+        i = int(hit[0])
+        t = wall[0] if i == 0 else wall[i - 1] + (target - acc[i - 1]) / (
+            acc[i] - acc[i - 1]) * (wall[i] - wall[i - 1])
+        assert s["time_to_baseline"]["variants"]["oat"]["ratio"] == pytest.approx(t / total)
+    assert s["training"]["patches"]["visual_tokens"] == 64    # 8 x 8 patches
+    assert s["training"]["oat"]["visual_tokens"] == 7 + 9     # slots + 3 x 3 agent grid
+    assert "| patches | 64 | 1 | 4 |" in (out / "report" / "results.md").read_text()
+
+    # resumable: the same call trains and evaluates nothing
+    before = (out / "results.jsonl").read_bytes()
+    events = len(report.read_jsonl(str(out / "log.jsonl")))
+    again = sim_claims.main(args + ["--report=0"])
+    assert again["complete"] and again["elapsed_s"] < 10
+    assert (out / "results.jsonl").read_bytes() == before
+    assert len(report.read_jsonl(str(out / "log.jsonl"))) == events
+
+    # a run whose estimated cost (from the runs above) exceeds the budget is skipped, noted
+    # (25 s budget - 20 s reserve: ~5 s left, below the ~10 s start-up + compile seen above)
+    late = sim_claims.main([a.replace("patches,oat", "single") for a in args]
+                           + ["--time_budget_s=25", "--report=0"])
+    assert not late["complete"] and late["runs"]["single-s0"]["train"] == "skipped"
+    assert any(x.startswith("single-s0: training skipped (time budget: estimated")
+               for x in late["skipped"]), late["skipped"]
+    assert not (out / "runs" / "single-s0" / "checkpoints").exists()
+    assert (out / "results.jsonl").read_bytes() == before
+
+    # pruning keeps each run's newest checkpoint only, once the others are evaluated
+    sim_claims.main(args + ["--prune_checkpoints", "--report=0"])
+    for name in ("patches-s0", "oat-s0"):
+        assert sim_claims.saved_steps(str(out / "runs" / name)) == [4]
+    assert (out / "results.jsonl").read_bytes() == before
+
+    # another experiment in the same --out is refused, naming the difference
+    with pytest.raises(SystemExit, match="steps: 4"):
+        sim_claims.main([a.replace("--steps=4", "--steps=6") for a in args])
