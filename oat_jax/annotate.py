@@ -66,6 +66,22 @@ def annotate_features(object_model: ObjectModel, gripper_model: GripperDetector,
                 confidence=grip["confidence"])
 
 
+def shared_backbone(object_model: ObjectModel, gripper_model: GripperDetector
+                    ) -> Callable[[Array, Array], tuple[Array, Array, Array]]:
+    """`policy.FeatureAnnotateFn` for heads trained on a VLA's own ViT features: `(features
+    (B, Hp, Wp, D), images) -> (masks (B, N, K), keypoint (B, 2), valid (B,) bool)`, with the
+    heads' parameters closed over. The VLA's single ViT pass then serves all three."""
+    obj_def, obj_state = nnx.split(object_model)
+    grip_def, grip_state = nnx.split(gripper_model)
+
+    def annotate_from_features(features: Array, images: Array):
+        out = annotate_features(nnx.merge(obj_def, obj_state), nnx.merge(grip_def, grip_state),
+                                features, features, images)
+        return out["masks"], out["keypoint"], out["valid"]
+
+    return annotate_from_features
+
+
 def annotate_frames(apply_fn: Callable[[Any, Array], tuple[Array, Array]], params: Any,
                     images: Array) -> tuple[Array, Array]:
     """Masks (B, N, Hp*Wp) float32 and keypoints (B, 3) float32 [x, y, valid] for a batch

@@ -8,7 +8,9 @@ Two layers:
   prefill, greedy decoding of the 7 action tokens with the KV cache (constrained to action
   ids), de-tokenisation and un-normalisation with the checkpoint's statistics. When the
   policy holds an `annotate` function (object model + gripper detector), masks and keypoints
-  are computed from the same images inside the same jit; otherwise the caller passes them
+  are computed from the same images inside the same jit; with an `annotate_features`
+  function (the shared backbone: object model and gripper head trained on this VLA's own ViT
+  features) they come from the policy's own ViT pass; otherwise the caller passes them
   (simulator oracle labels, or a separate annotator).
 - `Policy.__call__(images, instructions)` / `Policy.act(image, instruction)`: host-side
   wrappers that tokenise (cached per instruction), pad, and call the jitted `apply`. One
@@ -35,13 +37,19 @@ from oat_jax.text import Tokenizer
 
 # (images (B,H,W,3) uint8) -> (object_masks (B,N,K), gripper_kp (B,2), gripper_valid (B,))
 AnnotateFn = Callable[[jax.Array], tuple[jax.Array, jax.Array, jax.Array]]
+# (features (B,Hp,Wp,D) of the VLA's ViT, images) -> the same triple (shared backbone)
+FeatureAnnotateFn = Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array, jax.Array]]
 
 
 class Policy:
     """A VLA with its tokenizer and action statistics. See the module docstring."""
 
     def __init__(self, model: VLA, tokenizer: Tokenizer, norm_stats: NormStats, *,
-                 annotate: AnnotateFn | None = None, prompt_len: int = 64):
+                 annotate: AnnotateFn | None = None,
+                 annotate_features: FeatureAnnotateFn | None = None, prompt_len: int = 64):
+        if annotate is not None and annotate_features is not None:
+            raise ValueError("pass one of annotate (own encoders) and annotate_features "
+                             "(the VLA's ViT features), not both")
         if norm_stats is None:
             raise ValueError("a policy needs the action norm statistics of its training data")
         if norm_stats.dim != model.cfg.action_dim:
@@ -56,6 +64,7 @@ class Policy:
         self.action_tokenizer = tokenizer.action_tokenizer
         self.norm_stats = norm_stats
         self.annotate = annotate
+        self.annotate_features = annotate_features
         self.prompt_len = prompt_len
         self.image_hw = model.cfg.featurizer.image_hw
         self._prompts: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -81,7 +90,8 @@ class Policy:
                 gripper_kp, gripper_valid = kp, valid
         model = nnx.merge(self.graphdef, state)
         action_ids = model.generate(images, ids, attn_mask, self.action_tokenizer,
-                                    object_masks, gripper_kp, gripper_valid)
+                                    object_masks, gripper_kp, gripper_valid,
+                                    self.annotate_features)
         normalized = self.action_tokenizer.decode_jnp(action_ids)
         return unnormalize(normalized, self.norm_stats, xp=jnp)
 
@@ -107,7 +117,7 @@ class Policy:
             instructions = [instructions] * images.shape[0]
         if len(instructions) != images.shape[0]:
             raise ValueError(f"{len(instructions)} instructions for {images.shape[0]} images")
-        if self.annotate is None:
+        if self.annotate is None and self.annotate_features is None:
             if self.needs_masks and object_masks is None:
                 raise ValueError(f"visual_tokenizer {self.cfg.visual_tokenizer!r} needs object "
                                  "masks: pass them or build the policy with an annotator")

@@ -67,3 +67,32 @@ def test_refusals(setup):
                x["gripper_valid"])
     with pytest.raises(ValueError, match="2 instructions for 3 images"):
         policy(x["images"], INSTR, x["object_masks"], x["gripper_kp"], x["gripper_valid"])
+
+
+def test_shared_backbone_equals_labels_from_its_own_features(setup):
+    """Heads on the VLA's own ViT features (one ViT pass) give the actions of the same
+    policy fed the masks / keypoint those heads compute from `model.featurizer(images)`."""
+    import jax.numpy as jnp
+    from oat_jax import annotate
+    from oat_jax.models import gripper as G
+    from oat_jax.models import slots as S
+    tok, cfg, stats, model, policy, x = setup
+    fc = cfg.featurizer
+    k = fc.grid[0] * fc.grid[1]
+    obj = S.ObjectModel(S.object_model_config("tiny-test", n_slots=cfg.n_slots),
+                        feature_dim=fc.width, target_dim=fc.width, num_patches=k,
+                        rngs=nnx.Rngs(3))
+    grip = G.GripperDetector(G.gripper_config("tiny-test", threshold=0.0), patch_size=fc.patch_size,
+                             feature_dim=fc.width, rngs=nnx.Rngs(4))
+    shared = Policy(model, tok, stats, annotate_features=annotate.shared_backbone(obj, grip),
+                    prompt_len=32)
+    got = shared(x["images"], INSTR[0])
+    feats = model.featurizer(jnp.asarray(x["images"]))
+    out = annotate.annotate_features(obj, grip, feats, feats, jnp.asarray(x["images"]))
+    assert out["masks"].shape == (3, cfg.n_slots, k)
+    want = policy(x["images"], INSTR[0], np.asarray(out["masks"]), np.asarray(out["keypoint"]),
+                  np.asarray(out["valid"]))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="not both"):
+        Policy(model, tok, stats, annotate=lambda im: None,
+               annotate_features=annotate.shared_backbone(obj, grip))

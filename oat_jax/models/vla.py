@@ -112,9 +112,19 @@ class VLA(nnx.Module):
 
     # ------------------------------------------------------------------ pieces
     def visual_embeddings(self, images, object_masks=None, gripper_kp=None,
-                          gripper_valid=None) -> jax.Array:
-        """`(B, H, W, 3)` -> `(B, V, D_llm)` projected visual tokens."""
+                          gripper_valid=None, annotate_features=None) -> jax.Array:
+        """`(B, H, W, 3)` -> `(B, V, D_llm)` projected visual tokens.
+
+        annotate_features: optional `(features (B, Hp, Wp, D), images) -> (masks (B, N, K),
+          keypoint (B, 2), valid (B,))` run on this ViT's own features for whichever of
+          masks / keypoint is not given (the shared-backbone annotator: one ViT pass).
+        """
         feats = self.featurizer(images)
+        if annotate_features is not None and (object_masks is None or gripper_kp is None):
+            m, kp, valid = annotate_features(feats, images)
+            object_masks = m if object_masks is None else object_masks
+            if gripper_kp is None:
+                gripper_kp, gripper_valid = kp, valid
         tokens = self.visual_tokenizer(feats, object_masks, gripper_kp, gripper_valid)
         return self.projector(tokens).astype(self.llm.cfg.compute_dtype)
 
@@ -191,20 +201,23 @@ class VLA(nnx.Module):
 
     # ------------------------------------------------------------------ inference
     def generate(self, images, ids, attn_mask, action_tokenizer: ActionTokenizer,
-                 object_masks=None, gripper_kp=None, gripper_valid=None) -> jax.Array:
+                 object_masks=None, gripper_kp=None, gripper_valid=None,
+                 annotate_features=None) -> jax.Array:
         """Greedy decoding of `action_dim` action tokens with the KV cache.
 
         Args:
           images: `(B, H, W, 3) uint8`.
           ids, attn_mask: `(B, L)` left-padded prompts (`Tokenizer.inference_tokens`).
           action_tokenizer: the ids that may be emitted (decoding is constrained to them).
+          annotate_features: see `visual_embeddings`.
 
         Returns:
           `(B, action_dim) int32` action token ids.
         """
         self._check_images(images)
         b = ids.shape[0]
-        visual = self.visual_embeddings(images, object_masks, gripper_kp, gripper_valid)
+        visual = self.visual_embeddings(images, object_masks, gripper_kp, gripper_valid,
+                                        annotate_features)
         embeds, mask, _, _, _ = self._splice(ids, attn_mask.astype(bool), visual)
         t = embeds.shape[1]
         positions = (jnp.cumsum(mask, axis=1) - 1).astype(jnp.int32)
