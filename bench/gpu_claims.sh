@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# One GPU call for issues #9 and #5: sim_small patches vs oat through experiments/sim_claims.py
+# (shared four-suite dataset generated first), then short object-model / gripper-detector
+# runs on the same dataset scored on held-out episodes by oat_jax.annotator_eval. Every
+# stage has its own cap; small files come back as one tarball ($OUT/claims.tgz).
+#
+#   bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
+set -u
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+CLAIMS_S=${1:-360}; HSTEPS=${2:-1500}
+LOG="$OUT/gpu.txt"
+export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$LOG"
+stage() {  # name cap cmd...
+  local name=$1 cap=$2; shift 2
+  local t0=$SECONDS
+  echo "== $name (cap ${cap}s)" >> "$OUT/stages.log"
+  timeout -k 10 "$cap" "$@" >> "$OUT/stages.log" 2>&1
+  echo "stage $name rc=$? $((SECONDS - t0))s" | tee -a "$LOG"
+}
+DATA="('data/sim20',)"
+stage claims $((CLAIMS_S + 15)) python experiments/sim_claims.py --config=configs/sim_small.py \
+  --variants=patches,oat --seeds=0 --steps=1500 --eval_every=750 --episodes_per_task=5 \
+  --suites=spatial,object,goal,long --eval_batch_size=200 --out=runs/claims \
+  --time_budget_s="$CLAIMS_S" --set "data.paths=$DATA" --set data.generate.demos_per_task=20 \
+  --set data.generate.batch_size=400
+H="--config.data.paths=$DATA --config.data.generate.enabled=False --config.train.steps=$HSTEPS \
+  --config.train.warmup=200 --config.train.log_every=100 --config.train.ckpt_every=$HSTEPS \
+  --config.train.tqdm=False"
+stage objects 90 python train.py --config=configs/objects_sim.py --workdir=runs/objects $H
+stage gripper 60 python train.py --config=configs/gripper_sim.py --workdir=runs/gripper $H
+stage heldout 40 python -m oat_jax.sim.generate --suites=spatial,object,goal,long \
+  --demos_per_task=1 --resolution=128 --out=data/heldout128 --seed=7 --batch_size=400 --videos=0
+stage annot 40 python -m oat_jax.annotator_eval --objects=runs/objects --gripper=runs/gripper \
+  --data=data/heldout128 --out=runs/annotator_eval --episodes_per_task=1
+tar czf "$OUT/claims.tgz" --exclude=checkpoints --exclude=tb --exclude=xla_cache \
+  runs/claims runs/annotator_eval runs/objects/metrics.jsonl runs/gripper/metrics.jsonl \
+  data/sim20/dataset_info.json 2>/dev/null
+ls -la "$OUT"; tail -n 30 "$OUT/stages.log"
