@@ -156,7 +156,8 @@ def main(argv=None):
                               patch_size=max(1, args.resolution // 8))
         path = args.dataset_info
         if not path and config is not None:
-            path = os.path.join(config.data.paths[0], "dataset_info.json")
+            from oat_jax.data import hdf5
+            path = os.path.join(config.data.paths[0], hdf5.DATASET_INFO)
         if path and os.path.exists(path):
             with open(path) as f:
                 dataset_info = json.load(f)

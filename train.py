@@ -53,22 +53,17 @@ def _init_distributed() -> None:
         jax.distributed.initialize()
 
 
-def _has_task_files(path: str) -> bool:
-    from oat_jax.data import hdf5
-    try:
-        return bool(hdf5.find_task_files(path))
-    except FileNotFoundError:
-        return False
-
-
 def maybe_generate(config) -> None:
-    """Generates the config's simulator dataset on process 0 if it is missing."""
+    """Generates the config's simulator dataset on process 0 unless it is complete (its
+    `dataset_info.json`, written last, exists); an interrupted generation resumes task by
+    task."""
     import jax
     from jax.experimental import multihost_utils
 
     gen = config.data.generate
     out = config.data.paths[0]
-    if not gen.enabled or _has_task_files(out):
+    from oat_jax.data import hdf5
+    if not gen.enabled or os.path.exists(os.path.join(out, hdf5.DATASET_INFO)):
         return
     if jax.process_index() == 0:
         from oat_jax.sim import generate  # the one place training meets the simulator

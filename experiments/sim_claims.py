@@ -498,7 +498,7 @@ class Driver:
         except FileNotFoundError:
             have = False
         complete = have and (not exp.generate or
-                             os.path.exists(os.path.join(path, "dataset_info.json")))
+                             os.path.exists(os.path.join(path, hdf5.DATASET_INFO)))
         if complete:
             return True
         if not exp.generate:

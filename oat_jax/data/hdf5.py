@@ -44,6 +44,8 @@ ACTIONS = "actions"
 STATES = "states"
 REWARDS = "rewards"
 DONES = "dones"
+# Written last by a dataset generator: its presence marks a complete dataset.
+DATASET_INFO = "dataset_info.json"
 AGENTVIEW_RGB = "obs/agentview_rgb"
 EYE_IN_HAND_RGB = "obs/eye_in_hand_rgb"  # LIBERO's wrist camera; ours has none
 EE_POS = "obs/ee_pos"

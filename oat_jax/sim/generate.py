@@ -374,7 +374,7 @@ def generate(suites: Sequence[str] = tasks.SUITES, demos_per_task: int = 50,
         "tasks": {t.name: r for t, r in zip(chosen, rows)},
         "versions": _versions(),
     }
-    _write_json(os.path.join(out, "dataset_info.json"), summary)
+    _write_json(os.path.join(out, hdf5.DATASET_INFO), summary)
     return summary
 
 
