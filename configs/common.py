@@ -45,6 +45,7 @@ def base() -> ml_collections.ConfigDict:
     c.objects = o = ml_collections.ConfigDict()   # stage 'objects'
     o.preset = "sim"                   # oat_jax.models.slots.object_model_config name
     o.target = "pixels_patch"          # 'features' (FT-Dinosaur) | 'pixels_patch' | 'pixels_mean'
+    o.slot_init = "random"             # 'random' (DINOSAUR) | 'learned' (one query per slot)
 
     c.gripper = g = ml_collections.ConfigDict()   # stage 'gripper'
     g.preset = "sim"                   # oat_jax.models.gripper.gripper_config name

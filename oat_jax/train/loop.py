@@ -130,7 +130,8 @@ def _objects_stage(config) -> Stage:
     from oat_jax.models import slots
 
     oc = config.objects
-    ocfg = slots.object_model_config(oc.preset, n_slots=config.model.n_slots, target=oc.target)
+    ocfg = slots.object_model_config(oc.preset, n_slots=config.model.n_slots, target=oc.target,
+                                     slot_init=oc.get("slot_init", "random"))
 
     def model_fn(rngs):
         fcfg, enc = _encoder(config, rngs)
