@@ -17,15 +17,15 @@ stage() {  # name cap cmd...
   echo "stage $name rc=$? $((SECONDS - t0))s" | tee -a "$LOG"
 }
 TT="python bench/train_throughput.py --isolate=true --parallel_compile=6 --cache_dir=/tmp/oat_jax_xla_cache"
-stage train7b 235 $TT --sizes=7b --tokenizers=oat,patches --modes=lora --batches=16,32,64,128 \
-  --time_budget_s=220 --out="$OUT/train.jsonl"
-stage train_small 75 $TT --sizes=sim_small --tokenizers=oat,patches --modes=full \
-  --batches=64,256 --time_budget_s=65 --out="$OUT/train.jsonl"
-stage latency 100 python bench/latency.py --scan_layers --batches=1,64 --iters=10 \
+stage train7b 200 $TT --sizes=7b --tokenizers=oat,patches --modes=lora --batches=16,32,64,128 \
+  --time_budget_s=185 --out="$OUT/train.jsonl"
+stage train_small 60 $TT --sizes=sim_small --tokenizers=oat,patches --modes=full \
+  --batches=64,256 --time_budget_s=50 --out="$OUT/train.jsonl"
+stage latency 90 python bench/latency.py --scan_layers --batches=1,64 --iters=10 \
   --out="$OUT/latency.jsonl"
-stage sim 60 python bench/sim_throughput.py --batch=1024 --resolution=128 --steps=20 --repeats=2
-stage stability 50 python -m oat_jax.sim.env --envs 256 --steps 2000
-stage eval 70 python bench/eval_throughput.py --variants= --batches=1024 --max_steps=60
+stage sim 50 python bench/sim_throughput.py --batch=1024 --resolution=128 --steps=20 --repeats=2
+stage stability 40 python -m oat_jax.sim.env --envs 256 --steps 2000
+stage eval 60 python bench/eval_throughput.py --variants= --batches=1024 --max_steps=60
 grep -h '"status": "ok"' "$OUT/train.jsonl" | python -c "
 import json,sys
 for l in sys.stdin:
