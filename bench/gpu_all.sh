@@ -17,8 +17,10 @@ stage() {  # name cap cmd...
   echo "stage $name rc=$? $((SECONDS - t0))s" | tee -a "$LOG"
 }
 TT="python bench/train_throughput.py --isolate=true --parallel_compile=6 --cache_dir=/tmp/oat_jax_xla_cache"
-stage train7b 200 $TT --sizes=7b --tokenizers=oat,patches --modes=lora --batches=16,32,64,128 \
-  --time_budget_s=185 --out="$OUT/train.jsonl"
+stage train7b_oat 110 $TT --sizes=7b --tokenizers=oat --modes=lora --batches=16,32,64 \
+  --time_budget_s=100 --out="$OUT/train.jsonl"
+stage train7b_patches 100 $TT --sizes=7b --tokenizers=patches --modes=lora --batches=16,32 \
+  --time_budget_s=90 --out="$OUT/train.jsonl"
 stage train_small 60 $TT --sizes=sim_small --tokenizers=oat,patches --modes=full \
   --batches=64,256 --time_budget_s=50 --out="$OUT/train.jsonl"
 stage latency 90 python bench/latency.py --scan_layers --batches=1,64 --iters=10 \
