@@ -16,18 +16,20 @@ stage() {  # name cap cmd...
   timeout -k 10 "$cap" "$@" >> "$OUT/stages.log" 2>&1
   echo "stage $name rc=$? $((SECONDS - t0))s" | tee -a "$LOG"
 }
-TT="python bench/train_throughput.py --isolate=true --parallel_compile=6 --cache_dir=/tmp/oat_jax_xla_cache"
+# Unlimited grid budget, one process (--isolate=false): the stage cap is the budget, and a
+# killed stage frees the card (rows are written per batch as they finish).
+TT="python bench/train_throughput.py --isolate=false --time_budget_s=0 --parallel_compile=6 --cache_dir=/tmp/oat_jax_xla_cache"
 stage train7b_oat 110 $TT --sizes=7b --tokenizers=oat --modes=lora --batches=16,32,64 \
-  --time_budget_s=100 --out="$OUT/train.jsonl"
-stage train7b_patches 100 $TT --sizes=7b --tokenizers=patches --modes=lora --batches=16,32 \
-  --time_budget_s=90 --out="$OUT/train.jsonl"
-stage train_small 60 $TT --sizes=sim_small --tokenizers=oat,patches --modes=full \
-  --batches=64,256 --time_budget_s=50 --out="$OUT/train.jsonl"
-stage latency 90 python bench/latency.py --scan_layers --batches=1,64 --iters=10 \
+  --out="$OUT/train.jsonl"
+stage train7b_patches 95 $TT --sizes=7b --tokenizers=patches --modes=lora --batches=16,32 \
+  --out="$OUT/train.jsonl"
+stage train_small 50 $TT --sizes=sim_small --tokenizers=oat,patches --modes=full \
+  --batches=64,256 --out="$OUT/train.jsonl"
+stage latency 80 python bench/latency.py --scan_layers --batches=1,64 --iters=10 \
   --out="$OUT/latency.jsonl"
-stage sim 50 python bench/sim_throughput.py --batch=1024 --resolution=128 --steps=20 --repeats=2
-stage stability 40 python -m oat_jax.sim.env --envs 256 --steps 2000
-stage eval 60 python bench/eval_throughput.py --variants= --batches=1024 --max_steps=60
+stage sim 45 python bench/sim_throughput.py --batch=1024 --resolution=128 --steps=20 --repeats=2
+stage stability 35 python -m oat_jax.sim.env --envs 256 --steps 2000
+stage eval 50 python bench/eval_throughput.py --variants= --batches=1024 --max_steps=60
 grep -h '"status": "ok"' "$OUT/train.jsonl" | python -c "
 import json,sys
 for l in sys.stdin:
