@@ -5,12 +5,14 @@
 # bench/gpu_perf.sh (with the torch peer) and bench/gpu_sim.sh hold the fuller grids.
 #
 #   bash bench/gpu_all.sh            # results (logs + JSON lines) in $OUT
+#   STAGES="train7b_oat latency" bash bench/gpu_all.sh     # only these stages
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 LOG="$OUT/gpu.txt"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$LOG"
 stage() {  # name cap cmd...
   local name=$1 cap=$2; shift 2
+  if [ -n "${STAGES:-}" ] && [[ " $STAGES " != *" $name "* ]]; then return; fi
   local t0=$SECONDS
   echo "== $name (cap ${cap}s)" >> "$OUT/stages.log"
   timeout -k 10 "$cap" "$@" >> "$OUT/stages.log" 2>&1
