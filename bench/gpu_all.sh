@@ -27,7 +27,7 @@ stage train7b_patches 95 $TT --sizes=7b --tokenizers=patches --modes=lora --batc
   --out="$OUT/train.jsonl"
 stage train_small 50 $TT --sizes=sim_small --tokenizers=oat,patches --modes=full \
   --batches=64,256 --out="$OUT/train.jsonl"
-stage latency 80 python bench/latency.py --scan_layers --batches=1,64 --iters=10 \
+stage latency 80 python bench/latency.py --scan_layers --tokenizers=oat,patches --batches=1,64 --iters=10 \
   --out="$OUT/latency.jsonl"
 stage sim 45 python bench/sim_throughput.py --batch=1024 --resolution=128 --steps=20 --repeats=2
 stage stability 35 python -m oat_jax.sim.env --envs 256 --steps 2000

@@ -353,6 +353,13 @@ def _restore_or_init(config, workdir: str, factory: state_lib.StateFactory,
         raise ckpt_lib.CheckpointError(
             f"checkpoint step {step} was trained with other norm stats than "
             f"{workdir}/{stats_lib.STATS_FILE}")
+    saved_steps = meta.get("config", {}).get("train", {}).get("steps")
+    if saved_steps not in (None, tc.steps) and tc.schedule != "constant":
+        # train.steps may change on resume (to extend a run), but a decaying schedule is a
+        # function of it: the learning rate jumps to the new curve from this step on.
+        logging.warning("resuming a %s schedule with train.steps=%d (the checkpoint's run had "
+                        "%d): the learning rate follows the new schedule from step %d",
+                        tc.schedule, tc.steps, saved_steps, step)
     logging.info("resumed from step %d", step)
     return state
 
