@@ -75,7 +75,7 @@ def helper_encoder(vision: str, image_size: int, dtype: str, seed: int):
 def build(args) -> tuple[vla_lib.VLAConfig, dict[str, tuple[Policy, int]]]:
     vision, size, llm = VLAS[args.vla]
     tok = text.Tokenizer.train_local([INSTRUCTION])
-    vocab = -(-tok.vocab_size // 64) * 64 if args.vla != "7b" else 0
+    vocab = tok.padded_vocab_size if args.vla != "7b" else 0
     cfg = vla_lib.VLAConfig(vision=vision, image_size=size, llm=llm, vocab_size=vocab,
                             dtype=args.dtype, param_dtype=args.dtype,
                             scan_layers=bool(args.scan))

@@ -39,11 +39,11 @@ def build_agent(config) -> tuple[ev.Agent, ev.ObsSpec]:
     """A random-weight VLA agent for `config` (a train.py config) and its ObsSpec."""
     instructions = sorted({t.instruction for t in tasks.all_tasks()})
     tok = text.Tokenizer.train_local(instructions)
-    config.model.vocab_size = int(-(-tok.vocab_size // 64) * 64)
+    config.model.vocab_size = tok.padded_vocab_size
     cfg = vla_lib.VLAConfig.from_config(config.model)
     graphdef = nnx.split(nnx.eval_shape(lambda: vla_lib.build_vla(cfg)))[0]
     stats = A.compute_norm_stats(np.random.default_rng(0).uniform(-1, 1, (1000, 7)))
-    prompt_len = -(-tok.max_prompt_len(instructions) // 8) * 8
+    prompt_len = text.round_up(tok.max_prompt_len(instructions), text.PROMPT_MULTIPLE)
     policy = Policy(nnx.merge(graphdef, random_state(cfg)), tok, stats, prompt_len=prompt_len)
     return ev.vla_agent(policy), ev.obs_spec_from_config(config)
 

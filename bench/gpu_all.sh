@@ -7,17 +7,7 @@
 #   bash bench/gpu_all.sh            # results (logs + JSON lines) in $OUT
 #   STAGES="train7b_oat latency" bash bench/gpu_all.sh     # only these stages
 set -u
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-LOG="$OUT/gpu.txt"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$LOG"
-stage() {  # name cap cmd...
-  local name=$1 cap=$2; shift 2
-  if [ -n "${STAGES:-}" ] && [[ " $STAGES " != *" $name "* ]]; then return; fi
-  local t0=$SECONDS
-  echo "== $name (cap ${cap}s)" >> "$OUT/stages.log"
-  timeout -k 10 "$cap" "$@" >> "$OUT/stages.log" 2>&1
-  echo "stage $name rc=$? $((SECONDS - t0))s" | tee -a "$LOG"
-}
+source "$(dirname "$0")/gpu_stage.sh"
 # Unlimited grid budget, one process (--isolate=false): the stage cap is the budget, and a
 # killed stage frees the card (rows are written per batch as they finish).
 TT="python bench/train_throughput.py --isolate=false --time_budget_s=0 --parallel_compile=6 --cache_dir=/tmp/oat_jax_xla_cache"

@@ -6,18 +6,9 @@
 #
 #   bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
 set -u
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+source "$(dirname "$0")/gpu_stage.sh"
 CLAIMS_S=${1:-360}; HSTEPS=${2:-1500}
-LOG="$OUT/gpu.txt"
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$LOG"
-stage() {  # name cap cmd...
-  local name=$1 cap=$2; shift 2
-  local t0=$SECONDS
-  echo "== $name (cap ${cap}s)" >> "$OUT/stages.log"
-  timeout -k 10 "$cap" "$@" >> "$OUT/stages.log" 2>&1
-  echo "stage $name rc=$? $((SECONDS - t0))s" | tee -a "$LOG"
-}
 DATA="('data/sim20',)"
 stage claims $((CLAIMS_S + 15)) python experiments/sim_claims.py --config=configs/sim_small.py \
   --variants=patches,oat --seeds=0 --steps=1500 --eval_every=750 --episodes_per_task=5 \

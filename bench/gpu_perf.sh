@@ -5,19 +5,11 @@
 #
 #   bash bench/gpu_perf.sh [TRAIN_S] [LATENCY_S] [PEER_S]
 set -u
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+source "$(dirname "$0")/gpu_stage.sh"
 TRAIN_S=${1:-270}; LAT_S=${2:-150}; PEER_S=${3:-130}
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-python -c "import jax, flax; print('jax', jax.__version__, 'flax', flax.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"
-stage() {  # name cap cmd...
-  local name=$1 cap=$2; shift 2
-  local t0=$SECONDS
-  timeout -k 10 "$cap" "$@" > "$OUT/$name.log" 2>&1
-  echo "stage $name rc=$? ${SECONDS}-${t0}=$((SECONDS - t0))s" | tee -a "$OUT/gpu.txt"
-}
 stage train $((TRAIN_S + 20)) python bench/train_throughput.py --preset=h100 \
   --time_budget_s="$TRAIN_S" --out="$OUT/train.jsonl"
 stage latency "$LAT_S" python bench/latency.py --scan_layers --batches=1,8,32 --iters=10 \
   --out="$OUT/latency.jsonl"
 stage peer "$PEER_S" python bench/peer_torch.py --preset=h100 --out="$OUT/peer.jsonl"
-tail -n 40 "$OUT/train.log"; tail -n 20 "$OUT/latency.log" "$OUT/peer.log"
+tail -n 60 "$OUT/stages.log"

@@ -4,14 +4,7 @@
 #
 #   bash bench/gpu_sim.sh
 set -u
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-stage() {  # name cap cmd...
-  local name=$1 cap=$2; shift 2
-  local t0=$SECONDS
-  timeout -k 10 "$cap" "$@" > "$OUT/$name.log" 2>&1
-  echo "stage $name rc=$? $((SECONDS - t0))s" | tee -a "$OUT/gpu.txt"
-}
+source "$(dirname "$0")/gpu_stage.sh"
 stage sim1024 100 python bench/sim_throughput.py --batch=1024 --resolution=128,64,224 \
   --steps=20 --repeats=2
 stage sim_more 80 python bench/sim_throughput.py --batch=4096,256 --resolution=128 \
@@ -21,4 +14,4 @@ stage eval_oat 150 python bench/eval_throughput.py --variants= --batches=256,102
   --max_steps=60
 stage eval_patches 80 python bench/eval_throughput.py --variants=patches --batches=2048 \
   --max_steps=60
-tail -n 5 "$OUT"/*.log
+tail -n 40 "$OUT/stages.log"

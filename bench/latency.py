@@ -123,7 +123,7 @@ def main():
     print(f"copy bandwidth {bw / 1e12:.2f} TB/s", flush=True)
     rows = []
     from oat_jax.models.llama import llama_config
-    vocab = max(llama_config(a.llm).vocab_size, -(-tok.vocab_size // 64) * 64)
+    vocab = max(llama_config(a.llm).vocab_size, tok.padded_vocab_size)
     for name in a.tokenizers.split(","):
         cfg = vla_lib.VLAConfig(vision=a.vision, image_size=a.image_size, llm=a.llm,
                                 vocab_size=vocab,

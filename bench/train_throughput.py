@@ -351,15 +351,16 @@ class _Setup:
 def _setup(g: Group, attn: str | None) -> _Setup:
     size = SIZES[g.size]
     tok = _local_tokenizer()
-    vocab = -(-tok.vocab_size // 64) * 64 if size.vocab == "local" else 0
+    vocab = tok.padded_vocab_size if size.vocab == "local" else 0
     cfg = vla_config(g, vocab, attn)
     trainable = vla_lib.trainable_filter(cfg)
     schedule = optim.make_schedule(5e-4 if g.mode == "lora" else 2e-5, 1000)
     tx = optim.make_optimizer(schedule, clip_norm=1.0)   # OpenVLA: AdamW, clip 1.0
-    devices = jax.devices()[:g.devices] if g.devices else jax.devices()
+    devices = jax.devices()
     if g.devices > len(devices):
         raise ValueError(f"group {g.key()} asks for {g.devices} devices; "
                          f"{len(devices)} are present")
+    devices = devices[:g.devices or None]
     mesh = mesh_lib.make_mesh(data=-1 if g.fsdp != -1 else 1, fsdp=g.fsdp, devices=devices)
     factory = state_lib.StateFactory(make_model_fn(cfg, trainable, g.param_dtype), tx, mesh,
                                      trainable=trainable)

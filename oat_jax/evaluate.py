@@ -894,7 +894,7 @@ def load_vla(checkpoint: str, *, step: int | None = None, expect_model=None,
     or tokenizer, of another stage, or whose `config.model` differs from `expect_model`.
     The prompt length covers `instructions` (left padding changes no logit)."""
     import ml_collections
-    from oat_jax.text import Tokenizer
+    from oat_jax.text import PROMPT_MULTIPLE, Tokenizer, round_up
 
     meta = ckpt_lib.load_meta(checkpoint, step)
     config = ml_collections.ConfigDict(meta.get("config", {}))
@@ -908,7 +908,7 @@ def load_vla(checkpoint: str, *, step: int | None = None, expect_model=None,
     tok = ckpt_lib.load_tokenizer_proto(checkpoint, step)
     if tok is not None and instructions:
         need = Tokenizer.from_bytes(*tok).max_prompt_len(instructions)
-        prompt_len = max(prompt_len, -(-need // 8) * 8)
+        prompt_len = max(prompt_len, round_up(need, PROMPT_MULTIPLE))
     policy = load_policy(checkpoint, step=step, expect_model=expect_model, prompt_len=prompt_len)
     return policy, config, meta
 

@@ -43,6 +43,16 @@ def build_prompt(instruction: str) -> str:
     return f"In: What action should the robot take to {instruction.lower()}?\nOut:"
 
 
+# Rows of a local tokenizer's embedding table are padded to this multiple (matmul tiles);
+# padded prompt / row lengths to PROMPT_MULTIPLE.
+VOCAB_MULTIPLE = 64
+PROMPT_MULTIPLE = 8
+
+
+def round_up(n: int, multiple: int) -> int:
+    return int(-(-n // multiple) * multiple)
+
+
 class Tokenizer:
     """A sentencepiece tokenizer with VLA action ids.
 
@@ -182,6 +192,12 @@ class Tokenizer:
             ids[i, max_len - len(row):] = row
             attn[i, max_len - len(row):] = True
         return {"ids": ids, "attn_mask": attn}
+
+    @property
+    def padded_vocab_size(self) -> int:
+        """`vocab_size` rounded up to VOCAB_MULTIPLE: the LLM embedding size train.py gives
+        a model trained from scratch with this tokenizer."""
+        return round_up(self.vocab_size, VOCAB_MULTIPLE)
 
     def max_prompt_len(self, instructions: Iterable[str]) -> int:
         """Longest `prompt_ids` over instructions (to size `max_len`)."""

@@ -246,12 +246,12 @@ def _resolve_text(config, tok: text_lib.Tokenizer, files) -> None:
     """Fills `tokenizer.max_len` / `model.vocab_size` left at 0 and checks they fit."""
     need = tok.max_prompt_len(pipeline.instructions(files)) + actions_lib.ACTION_DIM + 1
     if config.tokenizer.max_len == 0:
-        config.tokenizer.max_len = int(-(-need // 8) * 8)
+        config.tokenizer.max_len = text_lib.round_up(need, text_lib.PROMPT_MULTIPLE)
     if need > config.tokenizer.max_len:
         raise ValueError(f"the longest instruction needs {need} tokens with its actions; "
                          f"tokenizer.max_len is {config.tokenizer.max_len}")
     if config.model.vocab_size == 0 and tok.kind == "local":
-        config.model.vocab_size = int(-(-tok.vocab_size // 64) * 64)
+        config.model.vocab_size = tok.padded_vocab_size
     vocab = vla_config(config).llm_config.vocab_size
     if tok.vocab_size > vocab:
         raise ValueError(f"the tokenizer has {tok.vocab_size} ids but the LLM embeds {vocab}; "

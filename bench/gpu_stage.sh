@@ -1,0 +1,18 @@
+# Sourced by the bench/gpu_*.sh call drivers: $OUT, the card and versions in $OUT/gpu.txt,
+# and `stage NAME CAP CMD...`, which runs CMD under a wall-clock cap of CAP seconds (so one
+# slow stage cannot eat the call), appends its output to $OUT/stages.log (one file: a GPU
+# call brings back at most 8) and its exit code and seconds to $OUT/gpu.txt. With
+# STAGES="a b" set, only the stages named there run.
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+LOG="$OUT/gpu.txt"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$LOG"
+python -c "import jax, flax; print('jax', jax.__version__, 'flax', flax.__version__, jax.devices())" \
+  | tee -a "$LOG"
+stage() {  # name cap cmd...
+  local name=$1 cap=$2; shift 2
+  if [ -n "${STAGES:-}" ] && [[ " $STAGES " != *" $name "* ]]; then return; fi
+  local t0=$SECONDS
+  echo "== $name (cap ${cap}s)" >> "$OUT/stages.log"
+  timeout -k 10 "$cap" "$@" >> "$OUT/stages.log" 2>&1
+  echo "stage $name rc=$? $((SECONDS - t0))s" | tee -a "$LOG"
+}
