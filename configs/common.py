@@ -46,6 +46,9 @@ def base() -> ml_collections.ConfigDict:
     o.preset = "sim"                   # oat_jax.models.slots.object_model_config name
     o.target = "pixels_patch"          # 'features' (FT-Dinosaur) | 'pixels_patch' | 'pixels_mean'
     o.slot_init = "random"             # 'random' (DINOSAUR) | 'learned' (one query per slot)
+    o.mask_source = "decoder"          # masks it exports: 'decoder' alphas | 'attention'
+    o.mask_loss = 0.0                  # weight of the label-mask loss (slots.co_membership_loss;
+                                       # needs data.masks='oracle'); 0 = unsupervised
 
     c.gripper = g = ml_collections.ConfigDict()   # stage 'gripper'
     g.preset = "sim"                   # oat_jax.models.gripper.gripper_config name

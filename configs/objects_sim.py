@@ -1,17 +1,24 @@
 """Stage 'objects': the object-mask model (slot attention, DINOSAUR-style) on the simulator.
 
-    python train.py --config=configs/objects_sim.py --workdir=runs/objects_sim
+    python train.py --config=configs/objects_sim.py --workdir=runs/objects
 
 A ViT-S/16 at 128 px and `models/slots.py`'s 'sim' object model (7 slots), trained together
-from scratch on the simulator's images by reconstructing patch pixels ('pixels_patch':
-FT-Dinosaur reconstructs a frozen pretrained encoder's features, which this offline setup
-has none of; `--config.objects.target=features` with `train.init_from` and
-`--config.train.freeze="('encoder',)"` is that variant). AdamW 4e-4 (DINOSAUR), 1000 warmup,
-cosine, batch 64, 50K steps.
+from scratch on the simulator's images. Loss: reconstruction of the patch pixels
+('pixels_patch') plus the simulator's segmentation as supervision of the masks
+(`objects.mask_loss`: `slots.co_membership_loss`, which needs no slot-to-object matching).
+The masks are the last Slot Attention iteration's (`objects.mask_source='attention'`), slots
+start from learned queries (deterministic). AdamW 4e-4 (DINOSAUR), 1000 warmup, cosine,
+batch 64, 50K steps.
 
-Expect: not yet measured; the loss (patch-pixel MSE) falls and `mask_max` rises toward 1 as
-slots specialise. FG-ARI against the simulator's segmentation is measured by the annotation /
-eval tools (oat_jax/segmentation_metrics.py).
+Why supervised: unsupervised (`--config.objects.mask_loss=0`, FT-Dinosaur's objective)
+collapses to uniform masks on these low-entropy scenes: one slot plus the decoder's position
+embedding reconstructs them (BENCHMARKS.md). FT-Dinosaur's own setting is
+`--config.objects.target=features` with a pretrained encoder (`train.init_from`,
+`--config.train.freeze="('encoder',)"`), `mask_loss=0`, `mask_source=decoder`.
+
+Expect (CPU, tiny scale: `vit-tiny-test` at 64 px, 1000 steps, batch 32, lr 1e-3): FG-ARI
+0.79 at the patch grid on 20 held-out episodes (0.07 unsupervised), 0.50 at pixels against
+the 8x8 grid's ceiling of 0.54 (BENCHMARKS.md, "Helper models on CPU").
 """
 
 from configs import sim_small
@@ -20,9 +27,12 @@ from configs import sim_small
 def get_config(arg: str = ""):
     c = sim_small.get_config("")
     c.stage = "objects"
-    c.objects.preset, c.objects.target = "sim", "pixels_patch"
+    o = c.objects
+    o.preset, o.target = "sim", "pixels_patch"
+    o.mask_loss, o.mask_source, o.slot_init = 1.0, "attention", "learned"
     c.model.dtype = "float32"
     c.data.image_aug = False
+    c.data.masks = "oracle"      # the label masks mask_loss reads
     t = c.train
     t.lr, t.warmup, t.steps, t.batch_size = 4e-4, 1_000, 50_000, 64
     return c

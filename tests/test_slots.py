@@ -265,3 +265,88 @@ def test_config_table_and_errors():
         S.ObjectModelConfig(slot_init="kmeans")
     with pytest.raises(ValueError, match="decoder_top_k"):
         S.ObjectModelConfig(n_slots=3, decoder_top_k=4)
+
+
+# ---- label supervision -------------------------------------------------------------------
+
+def _co_membership_numpy(masks, labels_masks, eps=1e-6):
+    """float64 loops over pairs: the balanced pairwise BCE of co_membership_loss."""
+    out = []
+    for m, t in zip(np.asarray(masks, np.float64), np.asarray(labels_masks, np.float64)):
+        k = m.shape[1]
+        pos = neg = w_pos = w_neg = 0.0
+        for i in range(k):
+            for j in range(k):
+                p = min(max(float(m[:, i] @ m[:, j]), eps), 1 - eps)
+                s = min(float(t[:, i] @ t[:, j]), 1.0)
+                pos -= s * np.log(p)
+                neg -= (1 - s) * np.log(1 - p)
+                w_pos, w_neg = w_pos + s, w_neg + 1 - s
+        out.append(pos / max(w_pos, eps) + neg / max(w_neg, eps))
+    return np.array(out)
+
+
+def _soft(rng, b, n, k):
+    x = rng.normal(size=(b, n, k)) * 2
+    return np.exp(x) / np.exp(x).sum(1, keepdims=True)
+
+
+def test_co_membership_loss_against_numpy_and_invariances():
+    rng = np.random.default_rng(3)
+    masks, labels = _soft(rng, 3, 4, 10), _soft(rng, 3, 5, 10)
+    got = np.asarray(S.co_membership_loss(jnp.asarray(masks), jnp.asarray(labels)))
+    np.testing.assert_allclose(got, _co_membership_numpy(masks, labels), rtol=1e-5)
+    # Invariant to the order of the slots and of the label masks.
+    perm = S.co_membership_loss(jnp.asarray(masks[:, ::-1]), jnp.asarray(labels[:, [2, 0, 4, 1, 3]]))
+    np.testing.assert_allclose(np.asarray(perm), got, rtol=1e-6)
+    # Hard labels: the exact grouping (in other slots) scores ~0; merging two objects or
+    # splitting one costs.
+    lab = np.array([[0, 0, 1, 1, 2, 2, 2, 0]])
+    onehot = lambda l, n: np.eye(n)[l].transpose(0, 2, 1)
+    exact = float(S.co_membership_loss(jnp.asarray(onehot(2 - lab, 4)), jnp.asarray(onehot(lab, 3)))[0])
+    merged = float(S.co_membership_loss(jnp.asarray(onehot(np.minimum(lab, 1), 4)),
+                                        jnp.asarray(onehot(lab, 3)))[0])
+    split = np.array([[0, 3, 1, 1, 2, 2, 2, 0]])
+    split = float(S.co_membership_loss(jnp.asarray(onehot(split, 4)), jnp.asarray(onehot(lab, 3)))[0])
+    assert exact < 1e-4 and merged > 1.0 and split > 1.0, (exact, merged, split)
+    with pytest.raises(ValueError, match="co_membership_loss wants"):
+        S.co_membership_loss(jnp.zeros((2, 4, 10)), jnp.zeros((2, 3, 9)))
+
+
+def test_mask_loss_teaches_the_grouping():
+    """With label masks the model learns the partition: features of 3 regions whose
+    *values* are random per image (a region is only a group of equal patches), FG-ARI over
+    all patches against the regions. Attention masks: these features carry no position, so
+    the decoder's alphas could not place a slot."""
+    model = _model(slot_init="learned", mask_source="attention")
+    from oat_jax import segmentation_metrics as sm
+    rng = np.random.default_rng(0)
+    regions = rng.integers(0, 3, (16, K))
+    values = rng.normal(size=(16, 3, D))
+    f = np.take_along_axis(values, regions[..., None], 1) + 0.05 * rng.normal(size=(16, K, D))
+    f = jnp.asarray(f, jnp.float32)
+    labels = jnp.asarray(np.eye(3)[regions].transpose(0, 2, 1), jnp.float32)
+
+    def train(weight):
+        graphdef, state = nnx.split(model)
+        tx = optax.adam(3e-3)
+        opt_state = tx.init(state)
+
+        @jax.jit
+        def step(state, opt_state, key):
+            def loss(st):
+                batch = {"features": f, "target_masks": labels}
+                return S.loss_fn(nnx.merge(graphdef, st), batch, key, mask_weight=weight)[0]
+            grads = jax.grad(loss)(state)
+            updates, opt_state = tx.update(grads, opt_state, state)
+            return optax.apply_updates(state, updates), opt_state
+
+        for i in range(100):
+            state, opt_state = step(state, opt_state, jax.random.key(i))
+        masks = np.asarray(nnx.merge(graphdef, state)(f)["masks"])
+        return float(np.mean(sm.fg_ari(regions, masks, ignore_label=None)))
+
+    supervised, unsupervised = train(1.0), train(0.0)
+    assert supervised > 0.9 and supervised > unsupervised + 0.3, (supervised, unsupervised)
+    with pytest.raises(ValueError, match="needs batch\\['target_masks'\\]"):
+        S.loss_fn(model, {"features": f}, None, mask_weight=1.0)

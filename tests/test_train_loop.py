@@ -2,6 +2,7 @@
 guards, train.py's locked config, the helper-model stages, FLOPs / peak bookkeeping."""
 
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -135,11 +136,13 @@ def test_configs_build_and_variants():
 @pytest.mark.slow
 def test_helper_model_stages_train(tmp_path):
     data = tl.write_dataset(str(tmp_path / "data"), n_tasks=1)
-    for stage, key in (("objects", "mse"), ("gripper", "px_err")):
+    for stage, key, mask_loss in (("objects", "mse", 0.0), ("objects", "mask_loss", 1.0),
+                                  ("gripper", "px_err", 0.0)):
         c = tl.tiny_config(data, steps=8, ckpt_every=8)
         c.stage = stage
         c.objects.preset = c.gripper.preset = "tiny-test"
-        wd = str(tmp_path / stage)
+        c.objects.mask_loss = mask_loss  # label-supervised masks: the pipeline adds them
+        wd = str(tmp_path / f"{stage}{mask_loss:g}")
         loop.train(c, wd)
         rows = [x for x in metrics_lib.read_jsonl(os.path.join(wd, metrics_lib.JSONL))
                 if "loss" in x]
@@ -187,3 +190,29 @@ def test_matmul_params_unrolls_scanned_layers():
     want = {k: x.size for k, x in flat.items() if x.ndim >= 2 and not
             set(k.split("/")) & set(flops_lib.TABLES)}
     assert loop_mm == want
+
+
+def test_objects_mask_loss_wiring():
+    """objects.mask_loss > 0 makes the pipeline read label masks, and refuses data without."""
+    from oat_jax.data import pipeline
+    c = tl.load_config("objects_sim", "")
+    c.objects.mask_loss = 0.0
+    assert not pipeline.spec_from_config(c).wants_masks
+    c.objects.mask_loss = 1.0
+    assert pipeline.spec_from_config(c).wants_masks
+    c.data.masks = "none"
+    with pytest.raises(ValueError, match="data.masks='oracle'"):
+        loop._objects_stage(c)
+
+
+@pytest.mark.slow
+def test_extending_a_decaying_schedule_warns(tmp_path, caplog):
+    """train.steps may grow on resume; with a cosine schedule the lr curve then changes,
+    which the log says (the constant schedule of the other tests stays silent)."""
+    data = tl.write_dataset(str(tmp_path / "data"), n_tasks=1)
+    wd = str(tmp_path / "run")
+    loop.train(tl.tiny_config(data, steps=4, ckpt_every=4, schedule="cosine"), wd)
+    with caplog.at_level(logging.WARNING):
+        loop.train(tl.tiny_config(data, steps=6, ckpt_every=6, schedule="cosine"), wd)
+    assert "resuming a cosine schedule with train.steps=6 (the checkpoint's run had 4)" in caplog.text
+    assert ckpt_lib.Checkpointer(wd).latest_step() == 6

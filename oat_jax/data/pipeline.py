@@ -307,7 +307,9 @@ def make_dataset(loader: FrameLoader, index: np.ndarray, *, global_batch: int, s
 def spec_from_config(config) -> PipelineSpec:
     """`PipelineSpec` from `config.model` / `config.data` / `config.tokenizer` and the stage."""
     d, m = config.data, config.model
-    fields = {"vla": FIELDS, "objects": ("images",),
+    # The object model reads label masks only when they supervise it (objects.mask_loss).
+    objects = ("images", "masks") if config.get("objects", {}).get("mask_loss", 0) else ("images",)
+    fields = {"vla": FIELDS, "objects": objects,
               "gripper": ("images", "keypoints")}.get(config.stage)
     if fields is None:
         raise ValueError(f"config.stage must be 'vla', 'objects' or 'gripper'; got "

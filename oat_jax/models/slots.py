@@ -27,6 +27,10 @@ patch features; with a fine-tuned encoder the target still comes from the frozen
 the default pixel target, since it keeps sub-patch edges) or 'pixels_mean' (per-patch mean
 RGB). `reconstruction_target` builds any of them.
 
+Label supervision (`loss_fn(mask_weight=)`): where labels are free (the simulator's
+segmentation), `co_membership_loss` adds a permutation-free mask loss; unsupervised
+reconstruction alone collapses to uniform masks on the simulator's low-entropy scenes.
+
 Shape letters: B batch, N slots, K = Hp*Wp patches, D input feature dim, Ds slot dim,
 Df target dim.
 """
@@ -365,17 +369,55 @@ def reconstruction_target(kind: str, *, features: Array | None = None,
     return pixel_targets(images, patch_size, kind)
 
 
-def loss_fn(model: ObjectModel, batch: dict[str, Array],
-            rng: Array | None) -> tuple[Array, dict[str, Array]]:
+def co_membership_loss(masks: Array, target_masks: Array, eps: float = 1e-6) -> Array:
+    """Permutation-free mask supervision: do two patches share a slot iff they share an
+    object?
+
+    Predicted co-membership of patches i, j is `sum_n m[n, i] m[n, j]` (the probability
+    that both land in the same slot); the target is the same product of the label masks
+    (1 for two patches of one object, fractions at object borders). The loss is a binary
+    cross-entropy over all K*K pairs, with same-object and different-object pairs averaged
+    separately and summed, so the background's many same-object pairs do not drown the
+    objects (unbalanced, "everything in one slot" is a deep local minimum). No slot-to-
+    object matching is needed, so it is jit-friendly, fixed-shape and invariant to the
+    order of both the slots and the label masks.
+
+    Args:
+      masks: (B, N, K) predicted soft masks, summing to 1 over N.
+      target_masks: (B, M, K) label masks summing to 1 over M (M may differ from N), e.g.
+        the simulator's `transforms.oracle_masks`.
+    Returns:
+      (B,) float32 loss per image; ~0 (the eps clip) only for a prediction that groups
+      exactly as hard labels do.
+    """
+    if masks.ndim != 3 or target_masks.ndim != 3 or masks.shape[::2] != target_masks.shape[::2]:
+        raise ValueError(f"co_membership_loss wants masks (B, N, K) and target_masks "
+                         f"(B, M, K); got {masks.shape} and {target_masks.shape}")
+    m = masks.astype(jnp.float32)
+    t = jax.lax.stop_gradient(target_masks).astype(jnp.float32)
+    pred = jnp.clip(jnp.einsum("bni,bnj->bij", m, m), eps, 1.0 - eps)
+    same = jnp.clip(jnp.einsum("bmi,bmj->bij", t, t), 0.0, 1.0)
+    diff = 1.0 - same
+    pos = -(same * jnp.log(pred)).sum((1, 2)) / jnp.maximum(same.sum((1, 2)), eps)
+    neg = -(diff * jnp.log1p(-pred)).sum((1, 2)) / jnp.maximum(diff.sum((1, 2)), eps)
+    return pos + neg
+
+
+def loss_fn(model: ObjectModel, batch: dict[str, Array], rng: Array | None,
+            mask_weight: float = 0.0) -> tuple[Array, dict[str, Array]]:
     """Train-step loss for the object model.
 
     batch: 'features' (B, K, D) or (B, Hp, Wp, D) — the encoder's features (with gradient,
       if the encoder is being fine-tuned); 'target' (B, K, Df) — optional, defaults to
-      stop_gradient(features) (FT-Dinosaur with a frozen encoder).
+      stop_gradient(features) (FT-Dinosaur with a frozen encoder); 'target_masks'
+      (B, M, K) — label masks, needed when mask_weight > 0.
     rng: key for the random slot init (None = deterministic init).
+    mask_weight: weight of `co_membership_loss` on the model's masks (0: unsupervised, as
+      FT-Dinosaur; > 0 uses the labels a simulator gives for free).
 
-    Returns (loss, metrics) with metrics {'mse', 'mask_max'}: mask_max is the mean over
-    patches of the largest mask weight (1 = hard assignment), a cheap collapse monitor.
+    Returns (loss, metrics) with metrics {'mse', 'mask_max'} (+ 'mask_loss'): mask_max is
+    the mean over patches of the largest mask weight (1 = hard assignment), a cheap
+    collapse monitor.
     """
     features = batch["features"]
     target = batch.get("target")
@@ -383,4 +425,11 @@ def loss_fn(model: ObjectModel, batch: dict[str, Array],
         target = reconstruction_target("features", features=features)
     out = model(features, rng=rng)
     mse = model.loss(out, target)
-    return mse, {"mse": mse, "mask_max": jnp.mean(jnp.max(out["masks"], axis=1))}
+    metrics = {"mse": mse, "mask_max": jnp.mean(jnp.max(out["masks"], axis=1))}
+    loss = mse
+    if mask_weight:
+        if batch.get("target_masks") is None:
+            raise ValueError("mask_weight > 0 needs batch['target_masks'] (B, M, K)")
+        metrics["mask_loss"] = jnp.mean(co_membership_loss(out["masks"], batch["target_masks"]))
+        loss = loss + mask_weight * metrics["mask_loss"]
+    return loss, metrics

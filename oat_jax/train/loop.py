@@ -131,7 +131,12 @@ def _objects_stage(config) -> Stage:
 
     oc = config.objects
     ocfg = slots.object_model_config(oc.preset, n_slots=config.model.n_slots, target=oc.target,
-                                     slot_init=oc.get("slot_init", "random"))
+                                     slot_init=oc.get("slot_init", "random"),
+                                     mask_source=oc.get("mask_source", "decoder"))
+    mask_weight = float(oc.get("mask_loss", 0.0))
+    if mask_weight and config.data.masks == "none":
+        raise ValueError("objects.mask_loss > 0 supervises the masks with labels: set "
+                         "data.masks='oracle' (the simulator's segmentation)")
 
     def model_fn(rngs):
         fcfg, enc = _encoder(config, rngs)
@@ -146,7 +151,9 @@ def _objects_stage(config) -> Stage:
         target = slots.reconstruction_target(ocfg.target, features=feats,
                                              images=batch["images"],
                                              patch_size=config.model.patch_size)
-        return slots.loss_fn(model.head, {"features": feats, "target": target}, rng)
+        return slots.loss_fn(model.head, {"features": feats, "target": target,
+                                          "target_masks": batch.get("object_masks")}, rng,
+                             mask_weight=mask_weight)
 
     return Stage(model_fn, loss_fn, _plain_trainable(config), *_encoder_components(config),
                  _num_patches(config))
