@@ -16,9 +16,10 @@ embedding reconstructs them (BENCHMARKS.md). FT-Dinosaur's own setting is
 `--config.objects.target=features` with a pretrained encoder (`train.init_from`,
 `--config.train.freeze="('encoder',)"`), `mask_loss=0`, `mask_source=decoder`.
 
-Expect (CPU, tiny scale: `vit-tiny-test` at 64 px, 1000 steps, batch 32, lr 1e-3): FG-ARI
-0.79 at the patch grid on 20 held-out episodes (0.07 unsupervised), 0.50 at pixels against
-the 8x8 grid's ceiling of 0.54 (BENCHMARKS.md, "Helper models on CPU").
+Expect (CPU, tiny scale: `vit-tiny-test` at 64 px, batch 32, lr 1e-3): FG-ARI at the patch
+grid on 20 held-out episodes 0.79 after 1000 steps, 0.83 after 3000 (0.07 unsupervised);
+0.53 at pixels against the 8x8 grid's ceiling of 0.54 (BENCHMARKS.md, "Object model with
+label supervision"). Not yet measured at this config's own scale (GPU).
 """
 
 from configs import sim_small
