@@ -213,5 +213,8 @@ def test_lora_grads_with_frozen_base_closed_over(llms):
     for path, g in g_scan.items():
         want = (np.stack([np.asarray(g_plain[("layers", i) + path[1:]][...]) for i in range(2)])
                 if path[0] == "layers" else np.asarray(g_plain[path][...]))
-        np.testing.assert_allclose(np.asarray(g[...]), want, rtol=2e-4, atol=1e-6)
+        # float32 sums in another order (scan + remat vs the loop): an absolute floor scaled
+        # to the gradient's size, as elements near zero carry the others' rounding.
+        np.testing.assert_allclose(np.asarray(g[...]), want, rtol=2e-4,
+                                   atol=1e-4 * np.abs(want).max())
     assert any(np.abs(np.asarray(g[...])).max() > 0 for g in g_scan.values())
