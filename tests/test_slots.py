@@ -297,17 +297,20 @@ def test_co_membership_loss_against_numpy_and_invariances():
     got = np.asarray(S.co_membership_loss(jnp.asarray(masks), jnp.asarray(labels)))
     np.testing.assert_allclose(got, _co_membership_numpy(masks, labels), rtol=1e-5)
     # Invariant to the order of the slots and of the label masks.
-    perm = S.co_membership_loss(jnp.asarray(masks[:, ::-1]), jnp.asarray(labels[:, [2, 0, 4, 1, 3]]))
+    perm = S.co_membership_loss(jnp.asarray(masks[:, ::-1]),
+                                jnp.asarray(labels[:, [2, 0, 4, 1, 3]]))
     np.testing.assert_allclose(np.asarray(perm), got, rtol=1e-6)
     # Hard labels: the exact grouping (in other slots) scores ~0; merging two objects or
     # splitting one costs.
     lab = np.array([[0, 0, 1, 1, 2, 2, 2, 0]])
-    onehot = lambda l, n: np.eye(n)[l].transpose(0, 2, 1)
-    exact = float(S.co_membership_loss(jnp.asarray(onehot(2 - lab, 4)), jnp.asarray(onehot(lab, 3)))[0])
-    merged = float(S.co_membership_loss(jnp.asarray(onehot(np.minimum(lab, 1), 4)),
-                                        jnp.asarray(onehot(lab, 3)))[0])
-    split = np.array([[0, 3, 1, 1, 2, 2, 2, 0]])
-    split = float(S.co_membership_loss(jnp.asarray(onehot(split, 4)), jnp.asarray(onehot(lab, 3)))[0])
+
+    def hard_loss(pred_labels):  # one-hot masks of 4 slots vs the 3 labels of `lab`
+        onehot = lambda l, n: jnp.asarray(np.eye(n)[l].transpose(0, 2, 1))
+        return float(S.co_membership_loss(onehot(pred_labels, 4), onehot(lab, 3))[0])
+
+    exact = hard_loss(2 - lab)
+    merged = hard_loss(np.minimum(lab, 1))
+    split = hard_loss(np.array([[0, 3, 1, 1, 2, 2, 2, 0]]))
     assert exact < 1e-4 and merged > 1.0 and split > 1.0, (exact, merged, split)
     with pytest.raises(ValueError, match="co_membership_loss wants"):
         S.co_membership_loss(jnp.zeros((2, 4, 10)), jnp.zeros((2, 3, 9)))
