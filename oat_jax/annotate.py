@@ -162,6 +162,25 @@ def make_annotator(encoder_apply: EncoderApply, object_model: ObjectModel,
                      num_patches=object_model.num_patches)
 
 
+def make_helper_fn(helper: nnx.Module) -> Callable[[Array], Array]:
+    """One helper model alone (`evaluate.load_helper`'s encoder + head) as a jitted
+    `images (B, H, W, 3) uint8 -> output`: an object model's masks (B, N, K) float32
+    summing to 1 over N, or a gripper detector's keypoints (B, 3) float32 [x, y, valid].
+    Scores one helper without the other (`annotator_eval`)."""
+    graphdef, state = nnx.split(helper)
+
+    def apply(st, images):
+        model = nnx.merge(graphdef, st)
+        feats = model.encoder(images) if model.encoder is not None else None
+        if isinstance(model.head, ObjectModel):
+            return model.head(feats)["masks"]
+        out = model.head(feats, images)
+        return keypoint_array(out["keypoint"], out["valid"])
+
+    jitted = jax.jit(apply)
+    return lambda images: annotate_frames(jitted, state, images)
+
+
 def _annotate_file(task: hdf5.TaskFile, annotator: Annotator, batch_size: int,
                    image_key: str, progress: tqdm | None) -> tuple[list, list]:
     """Runs the annotator over every frame of one file in full batches (frames of several

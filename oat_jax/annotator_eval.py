@@ -3,6 +3,7 @@
     python -m oat_jax.annotator_eval --objects=runs/objects_sim --gripper=runs/gripper_sim \
         --data=data/heldout --out=runs/annotator_eval
     python -m oat_jax.annotator_eval --oracle --data=data/heldout --out=runs/oracle_eval
+    python -m oat_jax.annotator_eval --gripper=runs/gripper_sim --data=data/heldout --out=DIR
 
 (`python -m oat_jax.sim.generate --suites=spatial --demos_per_task=2 --resolution=64
 --out=data/heldout --seed=7` makes a held-out set: a seed other than training's.)
@@ -11,7 +12,8 @@ Prints a markdown table, writes `annotator_metrics.json` and `overlays.png` unde
 `visual_tokens.label_masks` of the segmentation; keypoint: `obs/gripper_px`): FG-ARI / mBO at
 the patch grid and every gripper rate are then exactly 1 (with at most N - 2 visible
 objects), a check of the harness; its pixel FG-ARI is the ceiling any patch-grid mask
-reaches (below).
+reaches (below). With only one of `--objects` / `--gripper`, that model is scored and the
+oracle fills in the other half (`HalfAnnotator`; the table's title says which).
 
 Frames: of every task file (sorted paths), the first `episodes_per_task` demos; of each,
 `frames_per_episode` evenly spaced frames `floor(linspace(0, T-1, F) + 0.5)` (all frames if
@@ -53,7 +55,7 @@ import functools
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Union
 
 import jax
@@ -99,7 +101,34 @@ class OracleAnnotator:
         return masks.astype(np.float32), np.asarray(keypoints, np.float32)
 
 
-AnyAnnotator = Union[Annotator, OracleAnnotator]
+@dataclasses.dataclass(frozen=True)
+class HalfAnnotator:
+    """One trained helper scored alone: its half of the output from the model, the other
+    half from the simulator's labels (`oracle`), so an object model is scored without a
+    gripper detector and a detector without an object model. Exactly one of masks_fn
+    (images -> masks (B, N, K)) and keypoints_fn (images -> keypoints (B, 3) [x, y,
+    valid]) is set (`annotate.make_helper_fn`); the oracle's grid is the model's."""
+
+    oracle: OracleAnnotator
+    masks_fn: Callable[[jax.Array], jax.Array] | None = None
+    keypoints_fn: Callable[[jax.Array], jax.Array] | None = None
+
+    def __post_init__(self):
+        if (self.masks_fn is None) == (self.keypoints_fn is None):
+            raise ValueError("HalfAnnotator takes exactly one of masks_fn and keypoints_fn")
+
+    def __call__(self, images: np.ndarray, labels: np.ndarray, keypoints: np.ndarray
+                 ) -> tuple[Any, Any]:
+        """images (B, S, S, 3) uint8, labels (B, S, S), keypoints (B, 3) -> (masks, kps)."""
+        masks, kps = self.oracle(labels, keypoints)
+        if self.masks_fn is not None:
+            masks = self.masks_fn(jnp.asarray(images))
+        else:
+            kps = self.keypoints_fn(jnp.asarray(images))
+        return masks, kps
+
+
+AnyAnnotator = Union[Annotator, OracleAnnotator, HalfAnnotator]
 
 
 # ---- held-out frames ------------------------------------------------------------------
@@ -204,6 +233,8 @@ def load_heldout_frames(dataset_dir: str, image_size: int | None = None, *,
 
 def grid_of(annotator: AnyAnnotator, image_size: int) -> tuple[int, int]:
     """(grid side g, patch side p) of an annotator at input size S = g * p; checks they fit."""
+    if isinstance(annotator, HalfAnnotator):
+        annotator = annotator.oracle
     if isinstance(annotator, OracleAnnotator):
         p = annotator.patch_size
         if p < 1 or image_size % p:
@@ -256,6 +287,8 @@ def predict(annotator: AnyAnnotator, frames: HeldoutFrames, batch_size: int = 64
             keep = min(batch_size, n - lo)
             if isinstance(annotator, OracleAnnotator):
                 m, k = annotator(frames.labels[idx], frames.keypoints[idx])
+            elif isinstance(annotator, HalfAnnotator):
+                m, k = annotator(frames.images[idx], frames.labels[idx], frames.keypoints[idx])
             else:
                 m, k = annotator(jnp.asarray(frames.images[idx]))
             lab = upsample_argmax(jnp.asarray(m), g, s)
@@ -355,6 +388,9 @@ def evaluate_annotator(annotator: AnyAnnotator, dataset_dir: str, *,
 
 
 def _annotator_name(annotator: AnyAnnotator) -> str:
+    if isinstance(annotator, HalfAnnotator):
+        return ("object model + oracle keypoints" if annotator.masks_fn is not None else
+                "gripper model + oracle masks")
     return "oracle" if isinstance(annotator, OracleAnnotator) else "model"
 
 
@@ -458,12 +494,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--batch_size", type=int, default=64)
     p.add_argument("--n_overlays", type=int, default=8)
     p.add_argument("--image_size", type=int, default=0,
-                   help="0: the objects checkpoint's model.image_size (oracle without one: "
-                        "the dataset's resolution)")
+                   help="0: the objects (else gripper) checkpoint's model.image_size "
+                        "(oracle without one: the dataset's resolution)")
     p.add_argument("--patch_size", type=int, default=0,
                    help="oracle: 0 = the objects checkpoint's, else an 8x8 grid")
     p.add_argument("--n_slots", type=int, default=0,
-                   help="oracle: 0 = the objects checkpoint's, else 7")
+                   help="oracle (and --gripper alone): 0 = the objects checkpoint's, "
+                        "else 7")
     p.add_argument("--progress", type=int, default=1)
     return p.parse_args(argv)
 
@@ -473,9 +510,24 @@ def _checkpoint_model(path: str) -> dict:
     return dict(ckpt_lib.load_meta(path).get("config", {}).get("model", {}))
 
 
+def _half_annotator(objects: str, gripper: str, n_slots: int) -> HalfAnnotator:
+    """The one checkpoint given, the oracle standing in for the missing helper (its grid
+    and, for an object model, its slot count taken from the checkpoint)."""
+    from oat_jax.annotate import make_helper_fn
+    from oat_jax.evaluate import load_helper
+    helper, config = load_helper(objects or gripper, "objects" if objects else "gripper")
+    fn = make_helper_fn(helper)
+    oracle = OracleAnnotator(
+        n_slots=helper.head.config.n_slots if objects else (n_slots or 7),
+        patch_size=int(config["model"]["patch_size"]))
+    return HalfAnnotator(oracle, masks_fn=fn) if objects else HalfAnnotator(oracle,
+                                                                             keypoints_fn=fn)
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
-    model = _checkpoint_model(args.objects) if args.objects else {}
+    ckpt = args.objects or args.gripper
+    model = _checkpoint_model(ckpt) if ckpt else {}
     image_size = args.image_size or model.get("image_size") or None
     if args.oracle:
         if image_size is None:
@@ -484,11 +536,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         annotator: AnyAnnotator = OracleAnnotator(
             n_slots=args.n_slots or model.get("n_slots") or 7,
             patch_size=args.patch_size or model.get("patch_size") or image_size // 8)
-    else:
-        if not (args.objects and args.gripper):
-            raise SystemExit("pass --objects and --gripper checkpoints (or --oracle)")
+    elif args.objects and args.gripper:
         from oat_jax.evaluate import load_annotator
         annotator = load_annotator(args.objects, args.gripper)
+    elif ckpt:
+        annotator = _half_annotator(args.objects, args.gripper, args.n_slots)
+    else:
+        raise SystemExit("pass --objects and/or --gripper checkpoints (or --oracle)")
     frames = load_heldout_frames(args.data, image_size, episodes_per_task=args.episodes_per_task,
                                  frames_per_episode=args.frames_per_episode)
     metrics = evaluate_frames(annotator, frames, batch_size=args.batch_size,
@@ -504,7 +558,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     return metrics
 
 
-__all__ = ["OracleAnnotator", "HeldoutFrames", "frame_indices", "load_heldout_frames",
+__all__ = ["OracleAnnotator", "HalfAnnotator", "HeldoutFrames", "frame_indices", "load_heldout_frames",
            "grid_of", "upsample_argmax", "Predictions", "predict", "score",
            "evaluate_frames", "evaluate_annotator", "write_overlays", "format_table", "main",
            "METRICS_FILE",

@@ -913,26 +913,32 @@ def load_vla(checkpoint: str, *, step: int | None = None, expect_model=None,
     return policy, config, meta
 
 
+def load_helper(path: str, stage: str):
+    """The trained encoder + head (`loop.EncoderHead`) of a `train.py` checkpoint of stage
+    'objects' or 'gripper', and that checkpoint's config dict. Refuses another stage's
+    checkpoint and variables that do not fit its config."""
+    from flax import nnx
+    from oat_jax.train import loop
+
+    variables, config, _ = ckpt_lib.load_for_inference(path)
+    if config.get("stage") != stage:
+        raise ckpt_lib.CheckpointError(f"{path} is a {config.get('stage')!r} checkpoint; "
+                                       f"expected a {stage!r} one")
+    graphdef, state = nnx.split(loop.annotator_model(config))
+    try:
+        nnx.replace_by_pure_dict(state, variables)
+    except (KeyError, ValueError) as e:
+        raise ckpt_lib.CheckpointError(f"{path}: variables do not fit its config ({e})") from e
+    return nnx.merge(graphdef, state), config
+
+
 def load_annotator(objects_path: str, gripper_path: str):
     """An `annotate.Annotator` from an object-model and a gripper-detector checkpoint of
     `train.py` (stages 'objects' and 'gripper')."""
-    from flax import nnx
     from oat_jax import annotate as annotate_lib
-    from oat_jax.train import loop
 
-    def restore(path: str, stage: str):
-        variables, config, _ = ckpt_lib.load_for_inference(path)
-        if config.get("stage") != stage:
-            raise ckpt_lib.CheckpointError(f"{path} is a {config.get('stage')!r} checkpoint; "
-                                           f"expected a {stage!r} one")
-        graphdef, state = nnx.split(loop.annotator_model(config))
-        try:
-            nnx.replace_by_pure_dict(state, variables)
-        except (KeyError, ValueError) as e:
-            raise ckpt_lib.CheckpointError(f"{path}: variables do not fit its config ({e})") from e
-        return nnx.merge(graphdef, state)
-
-    objects, gripper = restore(objects_path, "objects"), restore(gripper_path, "gripper")
+    objects, _ = load_helper(objects_path, "objects")
+    gripper, _ = load_helper(gripper_path, "gripper")
     enc_apply, enc_params = annotate_lib.module_apply(objects.encoder)
     kw = {}
     if gripper.encoder is not None:
@@ -946,5 +952,6 @@ __all__ = ["ObsSpec", "obs_spec_from_config", "Obs", "make_observe", "Agent", "v
            "expert_agent", "episode_keys", "Rollout", "EvalSettings", "plan_chunks", "Episodes",
            "build_rollout", "run_episodes", "binomial_se", "summarize", "compare_to_generation",
            "format_table", "write_json", "video_frames", "write_videos", "EvalResult",
-           "evaluate", "load_vla", "load_annotator", "downscale_image", "downscale_labels",
+           "evaluate", "load_vla", "load_helper", "load_annotator", "downscale_image",
+           "downscale_labels",
            "crop_resize", "crop_image", "crop_labels", "crop_masks", "crop_keypoint_affine"]

@@ -318,3 +318,18 @@ def test_cli_with_tiny_untrained_checkpoints(data, tmp_path):
     assert saved["fg_ari"] == pytest.approx(want["fg_ari"], abs=1e-9)
     assert cv2.imread(os.path.join(out, ae.OVERLAYS_FILE)).shape == (
         2 * (4 * 64 + 4) + 4, 4 * (4 * 64 + 2) + 2, 3)
+
+    # One helper alone: the model's half as above, the oracle's labels for the other.
+    common = [f"--data={data}", f"--episodes_per_task={EPISODES}",
+              f"--frames_per_episode={FRAMES}", "--batch_size=16", "--n_overlays=2"]
+    grip = ae.main([f"--gripper={paths['gripper']}", f"--out={tmp_path / 'g'}"] + common)
+    assert grip["annotator"] == "gripper model + oracle masks"
+    for k in ("gripper_detection_rate", "gripper_mean_px_err", "gripper_box_iou_0.8"):
+        assert grip[k] == pytest.approx(got[k], rel=1e-6), k
+    assert grip["fg_ari_patch"] == pytest.approx(1.0) and grip["mbo_patch"] == pytest.approx(1.0)
+    obj = ae.main([f"--objects={paths['objects']}", f"--out={tmp_path / 'o'}"] + common)
+    assert obj["annotator"] == "object model + oracle keypoints"
+    np.testing.assert_allclose(obj["per_frame"]["fg_ari"], want["per_frame"], atol=1e-9)
+    assert obj["gripper_detection_rate"] == 1.0 and obj["gripper_mean_px_err"] == 0.0
+    with pytest.raises(SystemExit, match="--objects and/or --gripper"):
+        ae.main([f"--out={tmp_path / 'x'}"] + common)
