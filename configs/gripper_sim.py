@@ -1,17 +1,37 @@
 """Stage 'gripper': the gripper keypoint detector on the simulator.
 
     python train.py --config=configs/gripper_sim.py --workdir=runs/gripper_sim
+    python train.py --config=configs/gripper_sim.py:pixels224 --workdir=runs/gripper224
 
-A ViT-S/16 at 128 px feeding `models/gripper.py`'s 'sim' detector (patch heatmap + sub-patch
-offsets + pixel stem), trained on the simulator's projected gripper keypoints
-(`obs/gripper_px`, with visibility), with OpenVLA's crop augmentation moving the keypoint
-along. AdamW 3e-4, cosine, batch 64, 20K steps.
+Default: a ViT-S/16 at 128 px (the `sim_small` VLA's input) feeding `models/gripper.py`'s
+'sim' detector (patch heatmap + sub-patch offsets + pixel stem), trained on the simulator's
+projected gripper keypoints (`obs/gripper_px`, with visibility), with OpenVLA's crop
+augmentation moving the keypoint along. AdamW 3e-4, cosine, batch 64, 20K steps.
+Expect: not yet measured (a GPU run); `patch_acc` (keypoint patch right) should approach 1
+and `px_err` fall to a few pixels.
 
-Expect: not yet measured; `patch_acc` (keypoint patch right) should approach 1 and `px_err`
-fall to a few pixels; the paper's detector reaches IoU > 0.8 of a 64x32 box at 224 px.
+`:pixels224`: the paper's resolution, the 'pixels' detector (one 16 px strided conv and three
+residual 3x3 convs on the 14x14 grid, no ViT), generating its own data on first use (all four
+suites, 4 demos per task, 224 px, ~10 min on CPU). AdamW 1e-3, batch 32, 3000 steps.
+Expect (measured on the 2-core CPU machine, 19 min, BENCHMARKS.md): training `px_err` ~1.2,
+`patch_acc` ~0.95; on 40 held-out episodes of the four suites (`python -m oat_jax.sim.generate
+--suites=spatial,object,goal,long --demos_per_task=1 --resolution=224 --out=data/heldout224
+--seed=7`, then `python -m oat_jax.annotator_eval --gripper=runs/gripper224
+--data=data/heldout224 --episodes_per_task=1 --frames_per_episode=16 --out=DIR`) IoU > 0.8
+of the 64x32 box on 97 % of 640 frames, mean error 1.4 px.
 """
 
-from configs import sim_small
+from configs import common, sim_small
+
+
+def _pixels224(c):
+    c.gripper.preset = "pixels"
+    c.model.image_size, c.model.patch_size = 224, 16
+    c.data.paths = ("data/sim224",)
+    g = c.data.generate
+    g.suites, g.demos_per_task = ("spatial", "object", "goal", "long"), 4
+    t = c.train
+    t.batch_size, t.steps, t.warmup, t.lr, t.ckpt_every = 32, 3000, 100, 1e-3, 1000
 
 
 def get_config(arg: str = ""):
@@ -21,4 +41,5 @@ def get_config(arg: str = ""):
     c.model.dtype = "float32"
     c.data.masks = "none"
     c.data.keypoints = "oracle"
+    common.apply_variants(c, arg, {"pixels224": _pixels224})
     return c

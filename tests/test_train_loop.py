@@ -123,7 +123,7 @@ def test_configs_build_and_variants():
     from oat_jax.models.vla import VLAConfig
     for name, arg in [("tiny", ""), ("sim_small", ""), ("openvla_7b", ""),
                       ("openvla_7b", "lora"), ("oat_7b", ""), ("oat_7b", "lora,grid5"),
-                      ("objects_sim", ""), ("gripper_sim", "")]:
+                      ("objects_sim", ""), ("gripper_sim", ""), ("gripper_sim", "pixels224")]:
         c = tl.load_config(name, arg)
         assert c.stage in loop.STAGES, name
         VLAConfig.from_config({**c.model.to_dict(), "attention_impl": None})
@@ -131,6 +131,8 @@ def test_configs_build_and_variants():
     assert (c.model.lora_rank, c.model.grid_size, c.model.n_slots) == (32, 5, 15)
     with pytest.raises(ValueError, match="unknown config variant 'grid7'"):
         tl.load_config("oat_7b", "grid7")
+    c = tl.load_config("gripper_sim", "pixels224")   # a ViT-free detector at 224 px
+    assert (c.gripper.preset, c.model.image_size, c.model.patch_size) == ("pixels", 224, 16)
 
 
 @pytest.mark.slow
