@@ -25,7 +25,9 @@ Why this design rather than the paper's Faster R-CNN:
   (~160 GFLOP; DINOv2 + SigLIP is twice that).
 - The optional pixel stem (one strided conv, the size of a patch embedding) adds raw
   pixel detail where frozen features are coarse, or serves alone (features=None) as the
-  small CNN for a detector trained from scratch in the simulator.
+  small CNN for a detector trained from scratch in the simulator: the 'pixels' preset at
+  224 px (`configs/gripper_sim.py:pixels224`) meets the paper's box-IoU measure on 97 % of
+  held-out frames of the four suites after 3000 CPU steps (BENCHMARKS.md).
 
 Shape letters: B batch, Hp x Wp patch grid, K = Hp*Wp, D feature dim.
 """
