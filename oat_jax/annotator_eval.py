@@ -119,13 +119,11 @@ class HalfAnnotator:
 
     def __call__(self, images: np.ndarray, labels: np.ndarray, keypoints: np.ndarray
                  ) -> tuple[Any, Any]:
-        """images (B, S, S, 3) uint8, labels (B, S, S), keypoints (B, 3) -> (masks, kps)."""
-        masks, kps = self.oracle(labels, keypoints)
+        """images (B, S, S, 3) uint8, labels (B, S, S), keypoints (B, 3) -> (masks, kps).
+        Only the missing half is taken from the oracle (its label masks cost a pass)."""
         if self.masks_fn is not None:
-            masks = self.masks_fn(jnp.asarray(images))
-        else:
-            kps = self.keypoints_fn(jnp.asarray(images))
-        return masks, kps
+            return self.masks_fn(jnp.asarray(images)), np.asarray(keypoints, np.float32)
+        return self.oracle(labels, keypoints)[0], self.keypoints_fn(jnp.asarray(images))
 
 
 AnyAnnotator = Union[Annotator, OracleAnnotator, HalfAnnotator]
@@ -497,7 +495,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    help="0: the objects (else gripper) checkpoint's model.image_size "
                         "(oracle without one: the dataset's resolution)")
     p.add_argument("--patch_size", type=int, default=0,
-                   help="oracle: 0 = the objects checkpoint's, else an 8x8 grid")
+                   help="oracle: 0 = the objects (else gripper) checkpoint's, else an 8x8 "
+                        "grid")
     p.add_argument("--n_slots", type=int, default=0,
                    help="oracle (and --gripper alone): 0 = the objects checkpoint's, "
                         "else 7")
@@ -516,12 +515,11 @@ def _half_annotator(objects: str, gripper: str, n_slots: int) -> HalfAnnotator:
     from oat_jax.annotate import make_helper_fn
     from oat_jax.evaluate import load_helper
     helper, config = load_helper(objects or gripper, "objects" if objects else "gripper")
-    fn = make_helper_fn(helper)
     oracle = OracleAnnotator(
         n_slots=helper.head.config.n_slots if objects else (n_slots or 7),
         patch_size=int(config["model"]["patch_size"]))
-    return HalfAnnotator(oracle, masks_fn=fn) if objects else HalfAnnotator(oracle,
-                                                                             keypoints_fn=fn)
+    model_half = "masks_fn" if objects else "keypoints_fn"
+    return HalfAnnotator(oracle, **{model_half: make_helper_fn(helper)})
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -558,8 +556,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     return metrics
 
 
-__all__ = ["OracleAnnotator", "HalfAnnotator", "HeldoutFrames", "frame_indices", "load_heldout_frames",
-           "grid_of", "upsample_argmax", "Predictions", "predict", "score",
+__all__ = ["OracleAnnotator", "HalfAnnotator", "HeldoutFrames", "frame_indices",
+           "load_heldout_frames", "grid_of", "upsample_argmax", "Predictions", "predict", "score",
            "evaluate_frames", "evaluate_annotator", "write_overlays", "format_table", "main",
            "METRICS_FILE",
            "OVERLAYS_FILE"]
