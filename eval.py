@@ -139,11 +139,13 @@ def main(argv=None):
         expect = load_config_file(args.config).model if args.config else None
         policy, config, meta = ev.load_vla(args.checkpoint, step=step, expect_model=expect,
                                            instructions=[tasks.get(n).instruction for n in names])
-        if args.annotator_objects or args.annotator_gripper:
-            if not (args.annotator_objects and args.annotator_gripper):
-                raise SystemExit("pass both --annotator_objects and --annotator_gripper")
-            annotator = ev.load_annotator(args.annotator_objects, args.annotator_gripper)
-        spec = ev.obs_spec_from_config(config, meta, annotator=annotator is not None)
+        with_annotator = bool(args.annotator_objects or args.annotator_gripper)
+        if with_annotator and not (args.annotator_objects and args.annotator_gripper):
+            raise SystemExit("pass both --annotator_objects and --annotator_gripper")
+        spec = ev.obs_spec_from_config(config, meta, annotator=with_annotator)
+        if with_annotator:
+            annotator = ev.load_annotator(args.annotator_objects, args.annotator_gripper,
+                                          mask_grid=spec.grid)
         agent = ev.vla_agent(policy)
         info.update(step=meta.get("step"), config=ckpt_lib.config_to_dict(config))
     else:

@@ -721,7 +721,7 @@ def eval_worker(job: dict) -> int:
                                batch_size=e["batch_size"], videos_per_task=e["videos_per_task"],
                                max_steps=e["max_steps"])
     ann = job.get("annotators") or {}
-    annotator = ev.load_annotator(ann["objects"], ann["gripper"]) if ann else None
+    annotator = None   # loaded with the first checkpoint's mask grid
     instructions = [tasks.get(n).instruction for n in settings.tasks]
     rollout, signature, per_eval = None, None, 0.0
     for i, step in enumerate(job["steps"]):
@@ -730,7 +730,9 @@ def eval_worker(job: dict) -> int:
             return EXIT_BUDGET
         t0 = time.time()
         policy, config, meta = ev.load_vla(job["workdir"], step=step, instructions=instructions)
-        spec = ev.obs_spec_from_config(config, meta, annotator=annotator is not None)
+        spec = ev.obs_spec_from_config(config, meta, annotator=bool(ann))
+        if ann and annotator is None:
+            annotator = ev.load_annotator(ann["objects"], ann["gripper"], mask_grid=spec.grid)
         sig = json.dumps([meta.get("norm_stats"), meta.get("tokenizer"),
                           meta.get("config", {}).get("model"), policy.prompt_len,
                           dataclasses.asdict(spec)], sort_keys=True, default=str)

@@ -1,5 +1,12 @@
 """Object masks and gripper keypoints for frames: inside jit, and written into datasets.
 
+    python -m oat_jax.annotate --objects=runs/objects --gripper=runs/gripper \
+        --data=data/sim --grid=8
+
+adds `obs/object_masks` on the VLA's 8x8 patch grid and `obs/gripper_kp` to every demo
+(for `--config.data.masks=dataset --config.data.keypoints=dataset`); each helper sees the
+frames at its own training resolution.
+
 Two layers:
 - `annotate_features(object_model, gripper_model, object_features, gripper_features,
   images)`: the models on patch features, deterministic (no rng). The jitted policy calls
@@ -14,8 +21,10 @@ Two layers:
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -24,6 +33,7 @@ import numpy as np
 from flax import nnx
 from tqdm import tqdm
 
+from oat_jax import resample
 from oat_jax.data import hdf5
 from oat_jax.models.gripper import GripperDetector
 from oat_jax.models.slots import ObjectModel
@@ -98,14 +108,17 @@ class Annotator:
     """Encoder(s) + object model + gripper detector as one jitted pure function.
 
     apply_fn: jitted `(params, images (B, H, W, 3) uint8) -> (masks (B, N, K) float32,
-      keypoints (B, 3) float32)`; params: its parameter pytree
-      {'encoder', 'gripper_encoder', 'objects', 'gripper'}; n_slots N; num_patches K.
+      keypoints (B, 3) float32 [x, y, valid] in the pixels of `images`)`; params: its
+      parameter pytree {'encoder', 'gripper_encoder', 'objects', 'gripper'}; n_slots N;
+      num_patches K (of `mask_grid`); image_size: the smallest frame side it takes without
+      upsampling (the larger helper input; None: frames go to the helpers as given).
     """
 
     apply_fn: Callable[[Any, Array], tuple[Array, Array]]
     params: Any
     n_slots: int
     num_patches: int
+    image_size: int | None = None
 
     def __call__(self, images: Array) -> tuple[Array, Array]:
         return annotate_frames(self.apply_fn, self.params, images)
@@ -122,10 +135,18 @@ class Annotator:
         return annotate_images
 
 
+def _fit(images: Array, size: int | None) -> Array:
+    """Frames brought to a helper's training input side (cv2 INTER_AREA, as the data
+    pipeline resized its training frames); None leaves them as they are."""
+    return images if size is None else resample.resize_image(images, (size, size))
+
+
 def make_annotator(encoder_apply: EncoderApply, object_model: ObjectModel,
                    gripper_model: GripperDetector, *, encoder_params: Any = None,
                    gripper_encoder_apply: EncoderApply | None = None,
-                   gripper_encoder_params: Any = None) -> Annotator:
+                   gripper_encoder_params: Any = None, object_input: int | None = None,
+                   gripper_input: int | None = None,
+                   mask_grid: tuple[int, int] | None = None) -> Annotator:
     """Builds the jitted annotator.
 
     Args:
@@ -136,6 +157,11 @@ def make_annotator(encoder_apply: EncoderApply, object_model: ObjectModel,
       encoder_params: the encoder's parameters.
       gripper_encoder_apply / gripper_encoder_params: the gripper head's own encoder; when
         None and the head reads features, it reads `encoder_apply`'s (one shared ViT pass).
+      object_input / gripper_input: each helper's training input side S; frames (of any
+        size at least S) are area-resized to it inside the jit, and the keypoint is scaled
+        back to the frames' pixels. None: the frames reach that helper as given.
+      mask_grid: (Hp, Wp) patch grid of the returned masks (the VLA's), resampled from the
+        object model's own grid by `resample.resample_masks`; None: the object model's grid.
     """
     if not callable(encoder_apply):
         raise ValueError("make_annotator needs the object model's encoder_apply "
@@ -143,23 +169,37 @@ def make_annotator(encoder_apply: EncoderApply, object_model: ObjectModel,
     obj_def, obj_state = nnx.split(object_model)
     grip_def, grip_state = nnx.split(gripper_model)
     grip_uses_features = gripper_model.config.use_features
+    shares_encoder = grip_uses_features and gripper_encoder_apply is None
+    if shares_encoder and gripper_input != object_input:
+        raise ValueError(f"the gripper head reads the object encoder's features, so it sees "
+                         f"the object model's input ({object_input} px), not {gripper_input}")
 
     def apply(params, images):
-        obj_features = encoder_apply(params["encoder"], images)
+        obj_images = _fit(images, object_input)
+        grip_images = _fit(images, gripper_input)
+        obj_features = encoder_apply(params["encoder"], obj_images)
         grip_features = None
         if grip_uses_features:
-            grip_features = (obj_features if gripper_encoder_apply is None else
-                             gripper_encoder_apply(params["gripper_encoder"], images))
+            grip_features = (obj_features if shares_encoder else
+                             gripper_encoder_apply(params["gripper_encoder"], grip_images))
         out = annotate_features(nnx.merge(obj_def, params["objects"]),
                                 nnx.merge(grip_def, params["gripper"]),
-                                obj_features, grip_features, images)
-        return out["masks"], keypoint_array(out["keypoint"], out["valid"])
+                                obj_features, grip_features, grip_images)
+        masks = out["masks"]
+        if mask_grid is not None:
+            masks = resample.resample_masks(masks, obj_features.shape[1:3], mask_grid)
+        (h, w), (gh, gw) = images.shape[1:3], grip_images.shape[1:3]
+        keypoint = out["keypoint"] * jnp.asarray([w / gw, h / gh], jnp.float32)
+        return masks, keypoint_array(keypoint, out["valid"])
 
     params = {"encoder": encoder_params, "gripper_encoder": gripper_encoder_params,
               "objects": obj_state, "gripper": grip_state}
+    sizes = [s for s in (object_input, gripper_input) if s is not None]
     return Annotator(apply_fn=jax.jit(apply), params=params,
                      n_slots=object_model.config.n_slots,
-                     num_patches=object_model.num_patches)
+                     num_patches=(object_model.num_patches if mask_grid is None else
+                                  int(mask_grid[0]) * int(mask_grid[1])),
+                     image_size=max(sizes) if sizes else None)
 
 
 def make_helper_fn(helper: nnx.Module) -> Callable[[Array], Array]:
@@ -255,3 +295,41 @@ def annotate_dataset(dataset_dir: str, annotator: Annotator, batch_size: int, *,
     finally:
         bar.close()
     return {"files": len(tasks), "demos": demos, "frames": total}
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m oat_jax.annotate",
+                                description="Adds obs/object_masks and obs/gripper_kp to a "
+                                            "LIBERO-schema HDF5 dataset.")
+    p.add_argument("--objects", required=True, help="objects-stage checkpoint (train.py workdir)")
+    p.add_argument("--gripper", required=True, help="gripper-stage checkpoint")
+    p.add_argument("--data", required=True, help="dataset directory (or one .hdf5 file)")
+    p.add_argument("--grid", type=int, default=0,
+                   help="side of the patch grid the masks are written on: the VLA's "
+                        "model.image_size // model.patch_size (0: the object model's own)")
+    p.add_argument("--batch_size", type=int, default=64)
+    p.add_argument("--flip_vertical", action="store_true",
+                   help="real LIBERO files (stored upside down)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing annotations")
+    p.add_argument("--progress", type=int, default=1)
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, int]:
+    from oat_jax.evaluate import load_annotator
+    args = parse_args(argv)
+    if args.grid < 0:
+        raise SystemExit(f"--grid must be >= 0, got {args.grid}")
+    annotator = load_annotator(args.objects, args.gripper,
+                               mask_grid=(args.grid, args.grid) if args.grid else None)
+    summary = annotate_dataset(args.data, annotator, args.batch_size,
+                               flip_vertical=args.flip_vertical, overwrite=args.overwrite,
+                               progress=bool(args.progress))
+    print(f"annotated {summary['frames']} frames of {summary['demos']} demos in "
+          f"{summary['files']} files under {args.data} (masks: {annotator.n_slots} x "
+          f"{annotator.num_patches} patches)")
+    return summary
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

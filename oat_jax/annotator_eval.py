@@ -492,8 +492,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--batch_size", type=int, default=64)
     p.add_argument("--n_overlays", type=int, default=8)
     p.add_argument("--image_size", type=int, default=0,
-                   help="0: the objects (else gripper) checkpoint's model.image_size "
-                        "(oracle without one: the dataset's resolution)")
+                   help="0: the larger of the checkpoints' model.image_size (each helper "
+                        "gets its own by an area resize; oracle without one: the "
+                        "dataset's resolution)")
     p.add_argument("--patch_size", type=int, default=0,
                    help="oracle: 0 = the objects (else gripper) checkpoint's, else an 8x8 "
                         "grid")
@@ -537,6 +538,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     elif args.objects and args.gripper:
         from oat_jax.evaluate import load_annotator
         annotator = load_annotator(args.objects, args.gripper)
+        image_size = args.image_size or annotator.image_size   # the larger helper input
     elif ckpt:
         annotator = _half_annotator(args.objects, args.gripper, args.n_slots)
     else:

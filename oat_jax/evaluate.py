@@ -23,7 +23,7 @@ noise comes from that key). Same seed, same numbers.
 
 Observations (`ObsSpec`, mirroring `data/pipeline.py` + `data/transforms.py`): the renderer
 draws at the training dataset's resolution (as `sim/generate.py` did), uint8, row 0 at the
-top; an integer downscale to the model size is cv2's INTER_AREA (box mean, cv2's rounding);
+top; the shrink to the model size is cv2's INTER_AREA (`resample.resize_image`: cv2's pixels);
 a model trained with crop augmentation sees OpenVLA's eval centre crop (`crop_scale` area,
 resized back, bilinear); oracle masks are `visual_tokens.label_masks` of the segmentation
 labels (`SceneInfo.geom_object`: 0 background, 1 gripper, 2 + i object i) through the same
@@ -57,6 +57,7 @@ from oat_jax import checkpoint as ckpt_lib
 from oat_jax import fileio
 from oat_jax import viz
 from oat_jax import visual_tokens
+from oat_jax import resample
 from oat_jax.data import transforms
 from oat_jax.policy import Policy, load_policy
 from oat_jax.sim import env as env_lib
@@ -77,7 +78,7 @@ class ObsSpec:
     """How the policy's observation is made from the simulator (what training saw).
 
     render_size: renderer resolution (px, square): the training dataset's image side.
-    image_size: model input side S; render_size must be an integer multiple of it.
+    image_size: model input side S, at most render_size (shrunk as the pipeline shrinks).
     patch_size: ViT patch (px); masks are over the (S / patch)^2 grid.
     n_slots: object masks N.
     masks, keypoints: 'oracle' (simulator labels), 'annotator' (a mask / keypoint model run
@@ -101,11 +102,11 @@ class ObsSpec:
             if getattr(self, name) not in SOURCES:
                 raise ValueError(f"ObsSpec.{name} must be one of {SOURCES}; got "
                                  f"{getattr(self, name)!r}")
-        if self.render_size % self.image_size:
+        if self.render_size < self.image_size:
             raise ValueError(
-                f"the training images ({self.render_size} px) reach the model ({self.image_size} "
-                "px) through a non-integer resize; eval replicates only integer downscales "
-                "(cv2 INTER_AREA box means). Generate the dataset at the model's size.")
+                f"the training images ({self.render_size} px) are smaller than the model's input "
+                f"({self.image_size} px); eval replicates only the pipeline's shrinking resize "
+                "(cv2 INTER_AREA). Generate the dataset at the model's size or larger.")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size "
                              f"{self.patch_size}")
@@ -116,10 +117,6 @@ class ObsSpec:
     def grid(self) -> tuple[int, int]:
         g = self.image_size // self.patch_size
         return g, g
-
-    @property
-    def factor(self) -> int:
-        return self.render_size // self.image_size
 
     @property
     def crop_box(self) -> transforms.Box | None:
@@ -174,26 +171,6 @@ def obs_spec_from_config(config, meta: dict | None = None, *,
 
 
 # ---------------------------------------------------------------- jnp image transforms
-def downscale_image(images: jax.Array, k: int) -> jax.Array:
-    """cv2.resize(INTER_AREA) by an integer factor: `(..., H, W, C) uint8 -> (..., H/k, W/k, C)`.
-
-    Box means rounded as cv2 rounds them (checked against cv2 in the tests): its 2x path
-    adds half and shifts (round half up), the general path multiplies by 1/k^2 in float32
-    and rounds half to even."""
-    if k == 1:
-        return images
-    *lead, h, w, c = images.shape
-    s = images.reshape(*lead, h // k, k, w // k, k, c).astype(jnp.int32).sum(axis=(-4, -2))
-    if k == 2:
-        return ((s + 2) // 4).astype(jnp.uint8)
-    return jnp.round(s.astype(jnp.float32) * np.float32(1.0 / (k * k))).astype(jnp.uint8)
-
-
-def downscale_labels(labels: jax.Array, k: int) -> jax.Array:
-    """cv2.resize(INTER_NEAREST) by an integer factor: the top-left pixel of each block."""
-    return labels if k == 1 else labels[..., ::k, ::k]
-
-
 def _nearest_table(box: transforms.Box, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Flat source index and in-box flag of every output pixel of a nearest crop, taken
     from the numpy reference itself (cropping an index image)."""
@@ -277,7 +254,8 @@ class Obs:
     gripper_valid: jax.Array | None
 
 
-# (annotator params, images (B, S, S, 3) uint8) -> (masks (B, N, K), keypoints (B, 3) [x, y, valid])
+# (annotator params, rendered frames (B, R, R, 3) uint8) -> (masks (B, N, K), keypoints
+# (B, 3) [x, y, valid] in frame pixels)
 AnnotatorApply = Callable[[Any, jax.Array], tuple[jax.Array, jax.Array]]
 
 
@@ -288,8 +266,11 @@ def make_observe(spec: ObsSpec, renderer: render_lib.Renderer, geom_labels: np.n
 
     geom_labels: `(ngeom,)` segmentation label of each geom (`SceneInfo.geom_object`).
     annotator: `annotate.Annotator.apply_fn`, for 'annotator' sources. It runs on the
-      uncropped model-size image (as `annotate.py` ran on the dataset's frames); a crop then
-      moves its masks and keypoint with the image (`transforms.crop_masks` / crop_keypoint).
+      uncropped rendered frame, at the dataset's resolution (as `annotate.annotate_dataset`
+      ran on the dataset's frames; `load_annotator` resizes them to each helper's input),
+      and must return masks on the spec's grid (`load_annotator(..., mask_grid=spec.grid)`);
+      a crop then moves its masks and keypoint with the image (`transforms.crop_masks` /
+      crop_keypoint).
     """
     if (renderer.height, renderer.width) != (spec.render_size, spec.render_size):
         raise ValueError(f"renderer is {renderer.height}x{renderer.width}, the spec renders "
@@ -301,17 +282,17 @@ def make_observe(spec: ObsSpec, renderer: render_lib.Renderer, geom_labels: np.n
     # label of geom id g at index g + 1; index 0 (geom id -1, nothing hit) is background
     lut = jnp.asarray(np.concatenate([[scene.LABEL_BACKGROUND], geom_labels]).astype(np.uint8))
     num_labels = int(np.max(geom_labels)) + 1  # static bound for the oracle slot assignment
-    s, k, box, grid = spec.image_size, spec.factor, spec.crop_box, spec.grid
+    s, r, box, grid = spec.image_size, spec.render_size, spec.crop_box, spec.grid
     kp_scale = np.float32(s / spec.render_size)
     kp_a, kp_b = crop_keypoint_affine(box, (s, s)) if box is not None else (None, None)
 
     def observe(params, state: env_lib.State) -> Obs:
         rgb, geom_id, _ = render_lib.render_batch(renderer, state.data)
-        full = downscale_image(rgb, k)
+        full = resample.resize_image(rgb, (s, s))
         images = full if box is None else crop_image(full, box)
         masks = kp = visible = None
         if spec.masks == "oracle":
-            seg = downscale_labels(lut[geom_id + 1], k)
+            seg = resample.resize_labels(lut[geom_id + 1], (s, s))
             if box is not None:
                 seg = crop_labels(seg, box)
             masks = visual_tokens.label_masks(seg, spec.n_slots, grid, num_labels=num_labels)
@@ -319,11 +300,15 @@ def make_observe(spec: ObsSpec, renderer: render_lib.Renderer, geom_labels: np.n
             kp = state.gripper_px.astype(jnp.float32) * kp_scale
             visible = state.gripper_visible
         if wants_annotator:
-            a_masks, a_kp = annotator(params, full)
+            a_masks, a_kp = annotator(params, rgb)
             if spec.masks == "annotator":
+                if a_masks.shape[-1] != grid[0] * grid[1]:
+                    raise ValueError(f"annotator masks cover {a_masks.shape[-1]} patches, the "
+                                     f"model's grid is {grid[0]}x{grid[1]}: load it with "
+                                     f"mask_grid={tuple(grid)}")
                 masks = a_masks if box is None else crop_masks(a_masks, box, grid, (s, s))
             if spec.keypoints == "annotator":
-                kp, visible = a_kp[:, :2], a_kp[:, 2] > 0.5
+                kp, visible = a_kp[:, :2] * kp_scale, a_kp[:, 2] > 0.5
         valid = None
         if kp is not None:
             if box is not None:
@@ -932,26 +917,30 @@ def load_helper(path: str, stage: str):
     return nnx.merge(graphdef, state), config
 
 
-def load_annotator(objects_path: str, gripper_path: str):
+def load_annotator(objects_path: str, gripper_path: str, *,
+                   mask_grid: tuple[int, int] | None = None):
     """An `annotate.Annotator` from an object-model and a gripper-detector checkpoint of
-    `train.py` (stages 'objects' and 'gripper')."""
+    `train.py` (stages 'objects' and 'gripper'). Each helper sees frames at its own training
+    `model.image_size` (the annotator area-resizes larger frames); mask_grid: the grid of the
+    returned masks (the VLA's; None: the object model's own)."""
     from oat_jax import annotate as annotate_lib
 
-    objects, _ = load_helper(objects_path, "objects")
-    gripper, _ = load_helper(gripper_path, "gripper")
+    objects, obj_config = load_helper(objects_path, "objects")
+    gripper, grip_config = load_helper(gripper_path, "gripper")
     enc_apply, enc_params = annotate_lib.module_apply(objects.encoder)
     kw = {}
     if gripper.encoder is not None:
         g_apply, g_params = annotate_lib.module_apply(gripper.encoder)
         kw = dict(gripper_encoder_apply=g_apply, gripper_encoder_params=g_params)
-    return annotate_lib.make_annotator(enc_apply, objects.head, gripper.head,
-                                       encoder_params=enc_params, **kw)
+    return annotate_lib.make_annotator(
+        enc_apply, objects.head, gripper.head, encoder_params=enc_params,
+        object_input=int(obj_config["model"]["image_size"]),
+        gripper_input=int(grip_config["model"]["image_size"]), mask_grid=mask_grid, **kw)
 
 
 __all__ = ["ObsSpec", "obs_spec_from_config", "Obs", "make_observe", "Agent", "vla_agent",
            "expert_agent", "episode_keys", "Rollout", "EvalSettings", "plan_chunks", "Episodes",
            "build_rollout", "run_episodes", "binomial_se", "summarize", "compare_to_generation",
            "format_table", "write_json", "video_frames", "write_videos", "EvalResult",
-           "evaluate", "load_vla", "load_helper", "load_annotator", "downscale_image",
-           "downscale_labels",
+           "evaluate", "load_vla", "load_helper", "load_annotator",
            "crop_resize", "crop_image", "crop_labels", "crop_masks", "crop_keypoint_affine"]

@@ -117,3 +117,43 @@ def test_annotate_features_inside_jit_and_shared_backbone(models):
     np.testing.assert_array_equal(valid, kp3[:, 2] > 0.5)
     with pytest.raises(ValueError, match="uint8"):
         annotator(images.astype(jnp.float32))
+
+
+def test_helpers_at_their_own_resolutions(models):
+    """Frames larger than a helper's input are area-resized to it (cv2's pixels, the data
+    pipeline's resize); the keypoint comes back in the frames' pixels and the masks on the
+    requested grid (float64 references: cv2, overlap weights, block means)."""
+    from oat_jax.data import transforms as T
+    obj, grip, w = models            # both trained at 16 px (4x4 grid of 4-px patches)
+    pix = G.GripperDetector(G.gripper_config("pixels", hidden=8, pixel_channels=8,
+                                             threshold=0.02), patch_size=P, rngs=nnx.Rngs(3))
+    frames = np.random.default_rng(4).integers(0, 256, (3, 40, 40, 3)).astype(np.uint8)
+    small = np.stack([T.resize_image(f, (16, 16)) for f in frames])        # 40 -> 16: cv2
+    obj_def, obj_state = nnx.split(obj)
+    feats = encoder_apply(w, jnp.asarray(small))
+    want_masks = np.asarray(nnx.merge(obj_def, obj_state)(feats)["masks"], np.float64)
+
+    # objects at 16 px, the pixels-only detector at 40 (the frames as given), masks on 2x2
+    ann = annotate.make_annotator(encoder_apply, obj, pix, encoder_params=w, object_input=16,
+                                  mask_grid=(2, 2))
+    assert (ann.num_patches, ann.image_size) == (4, 16)
+    masks, kp = (np.asarray(a) for a in ann(jnp.asarray(frames)))
+    block = want_masks.reshape(3, 3, 2, 2, 2, 2).mean(axis=(3, 5)).reshape(3, 3, 4)
+    np.testing.assert_allclose(masks, block, atol=1e-5)
+    g = pix(None, jnp.asarray(frames))
+    np.testing.assert_allclose(kp[:, :2], np.asarray(g["keypoint"]), atol=1e-4)
+
+    # both at 16 px on the shared features: the keypoint scales back by 40 / 16
+    ann = annotate.make_annotator(encoder_apply, obj, grip, encoder_params=w, object_input=16,
+                                  gripper_input=16)
+    masks, kp = (np.asarray(a) for a in ann(jnp.asarray(frames)))
+    np.testing.assert_allclose(masks, want_masks, atol=1e-5)
+    g = grip(feats, jnp.asarray(small))
+    np.testing.assert_allclose(kp[:, :2], np.asarray(g["keypoint"]) * 2.5, rtol=1e-5, atol=1e-4)
+    np.testing.assert_array_equal(kp[:, 2] > 0.5, np.asarray(g["valid"]))
+
+    with pytest.raises(ValueError, match="reads the object encoder's features"):
+        annotate.make_annotator(encoder_apply, obj, grip, encoder_params=w, object_input=16,
+                                gripper_input=40)
+    with pytest.raises(ValueError, match="only shrinks"):
+        ann(jnp.asarray(frames[:, :8, :8]))

@@ -333,3 +333,17 @@ def test_cli_with_tiny_untrained_checkpoints(data, tmp_path):
     assert obj["gripper_detection_rate"] == 1.0 and obj["gripper_mean_px_err"] == 0.0
     with pytest.raises(SystemExit, match="--objects and/or --gripper"):
         ae.main([f"--out={tmp_path / 'x'}"] + common)
+
+    # `python -m oat_jax.annotate` writes the same annotator's outputs into a dataset, the
+    # masks averaged onto a coarser (VLA) grid: 8x8 -> 4x4 is a mean over 2x2 patch blocks.
+    ds = write_data(tmp_path / "to_annotate")
+    summary = annotate.main([f"--objects={paths['objects']}", f"--gripper={paths['gripper']}",
+                             f"--data={ds}", "--grid=4", "--batch_size=8", "--progress=0"])
+    assert summary == {"files": TASKS, "demos": TASKS * DEMOS, "frames": TASKS * DEMOS * LENGTH}
+    with hdf5.TaskFile(os.path.join(ds, "task_1.hdf5")) as task:
+        got_m, got_k = task.read(2, hdf5.OBJECT_MASKS), task.read(2, hdf5.GRIPPER_KP)
+    m, k = jax.device_get(ann(jnp.asarray(colour(np.stack([scene(1, 2, t)[0]
+                                                           for t in range(LENGTH)])))))
+    block = np.asarray(m, np.float64).reshape(LENGTH, -1, 4, 2, 4, 2).mean(axis=(3, 5))
+    np.testing.assert_allclose(got_m, block.reshape(LENGTH, -1, 16), atol=2e-3)   # float16
+    np.testing.assert_allclose(got_k, k, rtol=1e-5, atol=1e-4)

@@ -207,6 +207,17 @@ def test_objects_mask_loss_wiring():
         loop._objects_stage(c)
 
 
+def test_helper_stage_rejects_a_patch_size_its_vit_does_not_have():
+    """model.patch_size sizes the pixel targets: a value the ViT does not use is named up
+    front (it used to surface as a reconstruction shape mismatch inside the first step)."""
+    c = tl.load_config("objects_sim", "")
+    c.model.vision, c.model.image_size, c.model.patch_size = "vit-tiny-test", 64, 16
+    with pytest.raises(ValueError, match="patch_size=16 but vision 'vit-tiny-test' uses 8"):
+        loop.annotator_model(c)
+    c.model.patch_size = 8
+    assert loop.annotator_model(c).head.decoder.num_patches == 64   # the 8x8 grid
+
+
 @pytest.mark.slow
 def test_extending_a_decaying_schedule_warns(tmp_path, caplog):
     """train.steps may grow on resume; with a cosine schedule the lr curve then changes,

@@ -148,7 +148,8 @@ def check_dataset(files: Sequence[hdf5.TaskFile], spec: PipelineSpec) -> tuple[i
                     if (n, k) != want:
                         raise ValueError(f"{where}: {hdf5.OBJECT_MASKS!r} is (T, {n}, {k}); the "
                                          f"model wants (T, {want[0]}, {want[1]}) (n_slots, "
-                                         f"patch grid {spec.grid})")
+                                         f"patch grid {spec.grid}): annotate with "
+                                         f"--grid={spec.grid[0]} (python -m oat_jax.annotate)")
     s = spec.image_size
     if hw != (s, s) and not spec.resize:
         raise ValueError(f"dataset images are {hw[0]}x{hw[1]} but model.image_size is {s}; "

@@ -75,6 +75,14 @@ def featurizer_config(name: str, *, layer: int = -2, **vit_overrides) -> Featuri
                             layer=layer)
 
 
+def check_patch_size(cfg: FeaturizerConfig, patch_size: int | None, vision: str) -> None:
+    """`config.model.patch_size` sizes pixel targets, grids and heads elsewhere: it must be
+    the featurizer's own, else a mismatch surfaces later as an opaque shape error."""
+    if patch_size is not None and patch_size != cfg.patch_size:
+        raise ValueError(f"config.model.patch_size={patch_size} but vision {vision!r} uses "
+                         f"{cfg.patch_size}")
+
+
 class Featurizer(nnx.Module):
     """One or more ViTs on the same image; patch features concatenated on channels."""
 

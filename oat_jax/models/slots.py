@@ -110,6 +110,7 @@ _CONFIGS = {
                       decoder_hidden=(32, 32)),
     # Simulator scenes (few flat-shaded objects) on a small ViT's features.
     "sim": dict(n_slots=7, slot_dim=128, mlp_hidden=512, decoder_hidden=(512, 512, 512)),
+    "sim-lite": dict(n_slots=7, slot_dim=128, mlp_hidden=512, decoder_hidden=(128, 128)),
     # FT-Dinosaur / DINOSAUR's MLP-decoder setting: Ds 256, decoder 3 x 1024 hidden
     # (FT-Dinosaur's released models also decode only the top 3 slots: decoder_top_k=3).
     "ft-dinosaur": dict(n_slots=7, slot_dim=256, mlp_hidden=1024,

@@ -25,7 +25,7 @@ from flax import nnx
 
 from oat_jax.actions import ACTION_DIM, ActionTokenizer
 from oat_jax.models import lora as lora_lib
-from oat_jax.models.featurizer import Featurizer, Projector, featurizer_config
+from oat_jax.models.featurizer import Featurizer, Projector, check_patch_size, featurizer_config
 from oat_jax.models.llama import Llama, llama_config
 from oat_jax.models.visual_tokenizer import VisualTokenizer
 
@@ -67,9 +67,7 @@ class VLAConfig:
         if d.get("attention_impl") == "":
             d["attention_impl"] = None
         cfg = cls(**d)
-        if patch is not None and patch != cfg.featurizer.patch_size:
-            raise ValueError(f"config.model.patch_size={patch} but vision {cfg.vision!r} uses "
-                             f"{cfg.featurizer.patch_size}")
+        check_patch_size(cfg.featurizer, patch, cfg.vision)
         return cfg
 
     @property

@@ -118,11 +118,18 @@ class EncoderHead(nnx.Module):
         self.head = head
 
 
-def _encoder(config, rngs):
-    from oat_jax.models.featurizer import Featurizer, featurizer_config
+def _encoder_config(config):
+    from oat_jax.models.featurizer import check_patch_size, featurizer_config
     m = config.model
     fcfg = featurizer_config(m.vision, layer=m.vision_layer, image_size=m.image_size,
                              dtype=m.dtype, param_dtype=m.param_dtype, remat=m.remat)
+    check_patch_size(fcfg, m.patch_size, m.vision)
+    return fcfg
+
+
+def _encoder(config, rngs):
+    from oat_jax.models.featurizer import Featurizer
+    fcfg = _encoder_config(config)
     return fcfg, Featurizer(fcfg, rngs=rngs)
 
 
@@ -205,10 +212,7 @@ def _num_patches(config) -> int:
 
 
 def _encoder_components(config) -> tuple[list, dict[str, int]]:
-    from oat_jax.models.featurizer import featurizer_config
-    m = config.model
-    fcfg = featurizer_config(m.vision, layer=m.vision_layer, image_size=m.image_size)
-    comps, over = flops_lib.featurizer_components(fcfg, "encoder")
+    comps, over = flops_lib.featurizer_components(_encoder_config(config), "encoder")
     return comps + [flops_lib.Component("head", _num_patches(config))], over
 
 
