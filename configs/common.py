@@ -70,6 +70,7 @@ def base() -> ml_collections.ConfigDict:
     gen.suites = ("spatial",)
     gen.demos_per_task = 4
     gen.seed = 0
+    gen.resolution = 0                 # px; 0 = model.image_size (else set data.resize)
     gen.batch_size = 8
 
     c.tokenizer = t = ml_collections.ConfigDict()

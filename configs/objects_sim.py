@@ -22,7 +22,20 @@ grid on 20 held-out episodes 0.79 after 1000 steps, 0.83 after 3000 (0.07 unsupe
 label supervision"). Not yet measured at this config's own scale (GPU).
 """
 
-from configs import sim_small
+from configs import common, sim_small
+
+
+def _grid16(c):
+    """The CPU-scale recipe: a 16x16 grid (the paper's) from a tiny ViT at 128 px."""
+    c.objects.preset = "sim-lite"
+    m = c.model
+    m.vision, m.image_size, m.patch_size = "vit-tiny-test", 128, 8
+    d = c.data
+    d.paths, d.resize = ("data/sim224",), True
+    g = d.generate
+    g.suites, g.demos_per_task, g.resolution = ("spatial", "object", "goal", "long"), 4, 224
+    t = c.train
+    t.batch_size, t.steps, t.warmup, t.lr, t.ckpt_every = 32, 5000, 100, 1e-3, 1000
 
 
 def get_config(arg: str = ""):
@@ -36,4 +49,5 @@ def get_config(arg: str = ""):
     c.data.masks = "oracle"      # the label masks mask_loss reads
     t = c.train
     t.lr, t.warmup, t.steps, t.batch_size = 4e-4, 1_000, 50_000, 64
+    common.apply_variants(c, arg, {"grid16": _grid16})
     return c

@@ -123,7 +123,8 @@ def test_configs_build_and_variants():
     from oat_jax.models.vla import VLAConfig
     for name, arg in [("tiny", ""), ("sim_small", ""), ("openvla_7b", ""),
                       ("openvla_7b", "lora"), ("oat_7b", ""), ("oat_7b", "lora,grid5"),
-                      ("objects_sim", ""), ("gripper_sim", ""), ("gripper_sim", "pixels224")]:
+                      ("objects_sim", ""), ("gripper_sim", ""), ("gripper_sim", "pixels224"),
+                      ("objects_sim", "grid16")]:
         c = tl.load_config(name, arg)
         assert c.stage in loop.STAGES, name
         VLAConfig.from_config({**c.model.to_dict(), "attention_impl": None})
@@ -133,6 +134,9 @@ def test_configs_build_and_variants():
         tl.load_config("oat_7b", "grid7")
     c = tl.load_config("gripper_sim", "pixels224")   # a ViT-free detector at 224 px
     assert (c.gripper.preset, c.model.image_size, c.model.patch_size) == ("pixels", 224, 16)
+    c = tl.load_config("objects_sim", "grid16")    # a 16x16 grid from 224-px data, resized
+    assert loop.annotator_model(c).head.decoder.num_patches == 256
+    assert (c.data.resize, c.data.generate.resolution) == (True, 224)
 
 
 @pytest.mark.slow

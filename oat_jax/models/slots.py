@@ -110,6 +110,9 @@ _CONFIGS = {
                       decoder_hidden=(32, 32)),
     # Simulator scenes (few flat-shaded objects) on a small ViT's features.
     "sim": dict(n_slots=7, slot_dim=128, mlp_hidden=512, decoder_hidden=(512, 512, 512)),
+    # Same slots, a 16x smaller decoder: with label-supervised attention masks
+    # (`mask_source='attention'`) the decoder only serves the reconstruction term, and the
+    # full one is ~80 % of a CPU step on a 16x16 grid (configs/objects_sim.py:grid16).
     "sim-lite": dict(n_slots=7, slot_dim=128, mlp_hidden=512, decoder_hidden=(128, 128)),
     # FT-Dinosaur / DINOSAUR's MLP-decoder setting: Ds 256, decoder 3 x 1024 hidden
     # (FT-Dinosaur's released models also decode only the top 3 slots: decoder_top_k=3).
@@ -119,7 +122,8 @@ _CONFIGS = {
 
 
 def object_model_config(name: str, **overrides: Any) -> ObjectModelConfig:
-    """A named `ObjectModelConfig` ('tiny-test', 'sim', 'ft-dinosaur'), fields overridable."""
+    """A named `ObjectModelConfig` ('tiny-test', 'sim', 'sim-lite', 'ft-dinosaur'), fields
+    overridable."""
     if name not in _CONFIGS:
         raise ValueError(f"unknown object-model config {name!r}; known: {sorted(_CONFIGS)}")
     return ObjectModelConfig(**{**_CONFIGS[name], **overrides})
