@@ -7,7 +7,8 @@
 
 (`python -m oat_jax.sim.generate --suites=spatial --demos_per_task=2 --resolution=64
 --out=data/heldout --seed=7` makes a held-out set: a seed other than training's.)
-Prints a markdown table, writes `annotator_metrics.json` and `overlays.png` under --out.
+Prints a markdown table (plus one row per suite when the task files sit in suite directories,
+as `sim.generate` writes them), writes `annotator_metrics.json` and `overlays.png` under --out.
 `--oracle` scores the simulator's own labels through the same harness (masks:
 `visual_tokens.label_masks` of the segmentation; keypoint: `obs/gripper_px`): FG-ARI / mBO at
 the patch grid and every gripper rate are then exactly 1 (with at most N - 2 visible
@@ -265,6 +266,9 @@ class Predictions:
     keypoints: np.ndarray
     pixel_labels: np.ndarray
 
+    def take(self, idx: np.ndarray) -> "Predictions":
+        return Predictions(self.masks[idx], self.keypoints[idx], self.pixel_labels[idx])
+
 
 def predict(annotator: AnyAnnotator, frames: HeldoutFrames, batch_size: int = 64, *,
             progress: bool = False) -> Predictions:
@@ -339,13 +343,39 @@ def score(frames: HeldoutFrames, pred: Predictions, patch_size: int) -> dict[str
     return out
 
 
+# Metrics repeated per suite (`per_suite`) and the table columns that show them.
+SUITE_COLUMNS = (("FG-ARI patch", "fg_ari_patch"), ("mBO patch", "mbo_patch"),
+                 ("FG-ARI px", "fg_ari"), ("IoU > 0.8", "gripper_box_iou_0.8"),
+                 ("px err @ 224", "gripper_mean_px_err_224"))
+
+
+def suite_of_files(files: Sequence[str]) -> list[str]:
+    """Each task file's top-level directory under the files' common directory (a generated
+    dataset's suite: `goal/`, `long/`, ...); '' for files directly in it."""
+    if not files:
+        return []
+    root = os.path.commonpath([os.path.dirname(os.path.abspath(f)) for f in files])
+    parts = [os.path.relpath(os.path.abspath(f), root).split(os.sep) for f in files]
+    return [p[0] if len(p) > 1 else "" for p in parts]
+
+
 def evaluate_frames(annotator: AnyAnnotator, frames: HeldoutFrames, *, batch_size: int = 64,
                     progress: bool = False) -> dict[str, Any]:
-    """`evaluate_annotator` on frames already loaded by `load_heldout_frames`."""
+    """`evaluate_annotator` on frames already loaded by `load_heldout_frames`; with task
+    files in several suite directories, the same metrics per suite under 'per_suite'."""
     s = frames.images.shape[1]
     g, p = grid_of(annotator, s)
     pred = predict(annotator, frames, batch_size, progress=progress)
     out = score(frames, pred, p)
+    suites = np.asarray(suite_of_files(frames.files), dtype=object)
+    if len(set(suites)) > 1:
+        of_frame = suites[frames.frame[:, 0]]
+        out["per_suite"] = {}
+        for name in sorted(set(of_frame)):
+            idx = np.flatnonzero(of_frame == name)
+            m = score(frames.take(idx), pred.take(idx), p)
+            out["per_suite"][name or "."] = {**{k: m[k] for _, k in SUITE_COLUMNS},
+                                             "n_frames": int(len(idx))}
     out.update(annotator=_annotator_name(annotator), n_files=len(frames.files),
                n_episodes=len({(int(f), int(d)) for f, d, _ in frames.frame}),
                n_frames=len(frames), image_size=s, patch_size=p, grid=g,
@@ -454,6 +484,10 @@ TABLE_ROWS = (
 )
 
 
+def _fmt(v: float | None) -> str:
+    return "n/a" if v is None or v != v else f"{v:.4f}"
+
+
 def format_table(metrics: dict[str, Any]) -> str:
     """Markdown table of the headline metrics and the frame counts."""
     lines = [f"{metrics.get('annotator', 'model')} on {metrics.get('n_frames')} frames "
@@ -462,8 +496,13 @@ def format_table(metrics: dict[str, Any]) -> str:
              f"patches, {metrics.get('gripper_n_visible')} with a visible gripper", "",
              "| metric | value |", "| --- | --- |"]
     for label, key in TABLE_ROWS:
-        v = metrics.get(key)
-        lines.append(f"| {label} | {'n/a' if v is None or v != v else f'{v:.4f}'} |")
+        lines.append(f"| {label} | {_fmt(metrics.get(key))} |")
+    if metrics.get("per_suite"):
+        lines += ["", "| suite | frames | " + " | ".join(c for c, _ in SUITE_COLUMNS) + " |",
+                  "| --- " * (len(SUITE_COLUMNS) + 2) + "|"]
+        for name, m in metrics["per_suite"].items():
+            lines.append(f"| {name} | {m['n_frames']} | "
+                         + " | ".join(_fmt(m[k]) for _, k in SUITE_COLUMNS) + " |")
     return "\n".join(lines)
 
 
@@ -560,6 +599,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
 __all__ = ["OracleAnnotator", "HalfAnnotator", "HeldoutFrames", "frame_indices",
            "load_heldout_frames", "grid_of", "upsample_argmax", "Predictions", "predict", "score",
+           "suite_of_files",
            "evaluate_frames", "evaluate_annotator", "write_overlays", "format_table", "main",
            "METRICS_FILE",
            "OVERLAYS_FILE"]

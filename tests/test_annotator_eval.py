@@ -213,6 +213,32 @@ def test_oracle_scores_the_reference_values_and_the_cli_writes_them(data, tmp_pa
     np.testing.assert_array_equal(sheet[:half], sheet[half + 4:])
 
 
+def test_per_suite_rows(data, tmp_path, capsys):
+    """Task files in suite directories get per-suite metrics: each the plain mean over that
+    suite's frames (checked on the oracle's pixel FG-ARI, which varies by frame)."""
+    import shutil
+    assert ae.suite_of_files(["/r/a/x.hdf5", "/r/b/y.hdf5"]) == ["a", "b"]
+    assert ae.suite_of_files(["/r/x.hdf5", "/r/y.hdf5"]) == ["", ""]
+    assert ae.suite_of_files(["/r/x.hdf5", "/r/a/y.hdf5"]) == ["", "a"]
+    root = tmp_path / "suites"
+    write_data(root / "a")                                     # task_0, task_1
+    (root / "b").mkdir()
+    shutil.copy(root / "a" / "task_1.hdf5", root / "b" / "task_1.hdf5")
+    got = ae.main(["--oracle", f"--data={root}", f"--out={tmp_path / 'out'}",
+                   f"--image_size={S}", f"--patch_size={P}", f"--n_slots={N}",
+                   f"--episodes_per_task={EPISODES}", f"--frames_per_episode={FRAMES}",
+                   "--batch_size=8", "--n_overlays=1", "--progress=0"])
+    per = got["per_suite"]
+    assert sorted(per) == ["a", "b"] and (per["a"]["n_frames"], per["b"]["n_frames"]) == (16, 8)
+    file_of = np.asarray(got["per_frame"]["frame"])[:, 0]       # a/task_0, a/task_1, b/task_1
+    ari = np.asarray(got["per_frame"]["fg_ari"], np.float64)
+    assert per["a"]["fg_ari"] == pytest.approx(ari[file_of < 2].mean(), rel=1e-12)
+    assert per["b"]["fg_ari"] == pytest.approx(ari[file_of == 2].mean(), rel=1e-12)
+    assert per["b"]["fg_ari"] == pytest.approx(ari[file_of == 1].mean(), rel=1e-12)  # a copy
+    assert per["b"]["fg_ari_patch"] == 1.0 and per["b"]["gripper_box_iou_0.8"] == 1.0
+    assert f"| b | 8 | 1.0000 | 1.0000 | {per['b']['fg_ari']:.4f} |" in capsys.readouterr().out
+
+
 def test_image_annotator_matches_the_oracle_and_wrong_ones_degrade_as_computed(data):
     ann = colour_annotator()
     kw = dict(episodes_per_task=EPISODES, frames_per_episode=FRAMES, batch_size=8,
