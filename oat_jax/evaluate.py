@@ -55,9 +55,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from oat_jax import checkpoint as ckpt_lib
 from oat_jax import fileio
+from oat_jax import resample
 from oat_jax import viz
 from oat_jax import visual_tokens
-from oat_jax import resample
 from oat_jax.data import transforms
 from oat_jax.policy import Policy, load_policy
 from oat_jax.sim import env as env_lib
@@ -282,7 +282,7 @@ def make_observe(spec: ObsSpec, renderer: render_lib.Renderer, geom_labels: np.n
     # label of geom id g at index g + 1; index 0 (geom id -1, nothing hit) is background
     lut = jnp.asarray(np.concatenate([[scene.LABEL_BACKGROUND], geom_labels]).astype(np.uint8))
     num_labels = int(np.max(geom_labels)) + 1  # static bound for the oracle slot assignment
-    s, r, box, grid = spec.image_size, spec.render_size, spec.crop_box, spec.grid
+    s, box, grid = spec.image_size, spec.crop_box, spec.grid
     kp_scale = np.float32(s / spec.render_size)
     kp_a, kp_b = crop_keypoint_affine(box, (s, s)) if box is not None else (None, None)
 
