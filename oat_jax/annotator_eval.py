@@ -311,6 +311,16 @@ def _nanmean(x: np.ndarray) -> float:
     return float(np.mean(x[~np.isnan(x)])) if np.any(~np.isnan(x)) else float("nan")
 
 
+def _episode_se(values: np.ndarray, frame: np.ndarray) -> float:
+    """Standard error of the mean over episodes (file, demo) of their per-frame means: the
+    frames of one episode are correlated, so episodes are the independent samples."""
+    values = np.asarray(values, np.float64)
+    keys = [(int(f), int(d)) for f, d, _ in frame]
+    means = [_nanmean(values[[k == e for k in keys]]) for e in sorted(set(keys))]
+    means = np.asarray([m for m in means if m == m])
+    return float(means.std(ddof=1) / np.sqrt(len(means))) if len(means) > 1 else float("nan")
+
+
 def score(frames: HeldoutFrames, pred: Predictions, patch_size: int) -> dict[str, Any]:
     """The metrics of predictions on frames (module docstring); per-frame values under
     'per_frame'."""
@@ -333,6 +343,8 @@ def score(frames: HeldoutFrames, pred: Predictions, patch_size: int) -> dict[str
     out: dict[str, Any] = {
         "fg_ari": _nanmean(ari), "mbo": _nanmean(bo),
         "fg_ari_patch": _nanmean(ari_p), "mbo_patch": _nanmean(bo_p),
+        "fg_ari_se": _episode_se(ari, frames.frame), "fg_ari_patch_se": _episode_se(
+            ari_p, frames.frame),
         "frames_with_foreground": int(np.sum(~np.isnan(ari))),
     }
     out.update({f"gripper_{k}": v for k, v in kp.items()})
@@ -472,6 +484,7 @@ TABLE_ROWS = (
     ("FG-ARI (pixels, masks upsampled)", "fg_ari"),
     ("mBO (pixels)", "mbo"),
     ("FG-ARI (patch grid)", "fg_ari_patch"),
+    ("  its standard error over episodes", "fg_ari_patch_se"),
     ("mBO (patch grid)", "mbo_patch"),
     ("gripper box IoU > 0.8 (64x32 @ 224 px)", "gripper_box_iou_0.8"),
     ("gripper mean box IoU", "gripper_mean_box_iou"),

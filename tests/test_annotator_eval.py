@@ -236,6 +236,12 @@ def test_per_suite_rows(data, tmp_path, capsys):
     assert per["b"]["fg_ari"] == pytest.approx(ari[file_of == 2].mean(), rel=1e-12)
     assert per["b"]["fg_ari"] == pytest.approx(ari[file_of == 1].mean(), rel=1e-12)  # a copy
     assert per["b"]["fg_ari_patch"] == 1.0 and per["b"]["gripper_box_iou_0.8"] == 1.0
+    # Episodes (file, demo) are the independent samples: the SE of their mean FG-ARIs.
+    demo_of = np.asarray(got["per_frame"]["frame"])[:, 1]
+    ep = np.asarray([ari[(file_of == f) & (demo_of == d)].mean()
+                     for f in range(3) for d in range(EPISODES)])
+    assert got["fg_ari_se"] == pytest.approx(ep.std(ddof=1) / np.sqrt(len(ep)), rel=1e-12)
+    assert got["fg_ari_patch_se"] == 0.0
     assert f"| b | 8 | 1.0000 | 1.0000 | {per['b']['fg_ari']:.4f} |" in capsys.readouterr().out
 
 
