@@ -1,6 +1,7 @@
 """Stage 'objects': the object-mask model (slot attention, DINOSAUR-style) on the simulator.
 
     python train.py --config=configs/objects_sim.py --workdir=runs/objects
+    python train.py --config=configs/objects_sim.py:grid16 --workdir=runs/objects16   # CPU
 
 A ViT-S/16 at 128 px and `models/slots.py`'s 'sim' object model (7 slots), trained together
 from scratch on the simulator's images. Loss: reconstruction of the patch pixels
@@ -20,22 +21,30 @@ Expect (CPU, tiny scale: `vit-tiny-test` at 64 px, batch 32, lr 1e-3): FG-ARI at
 grid on 20 held-out episodes 0.79 after 1000 steps, 0.83 after 3000 (0.07 unsupervised);
 0.53 at pixels against the 8x8 grid's ceiling of 0.54 (BENCHMARKS.md, "Object model with
 label supervision"). Not yet measured at this config's own scale (GPU).
+
+`:grid16`, the CPU-scale recipe that meets the FG-ARI goal: the paper's 16x16 grid from a
+small ViT (`vit-mini8`: 8 px patches at 128 px, 4 blocks, 64 wide) and the 'sim-lite' head
+(a 128-wide decoder), on the four suites' 224-px demos resized to 128 (generated on first
+use, 4 per task, shared with `gripper_sim.py:pixels224`), batch 32, AdamW 1e-3, 3500 steps.
+Expect (measured on the 2-core CPU machine, ~1 h): FG-ARI at the patch grid 0.82 after 1000
+steps, 0.906 +- 0.009 after 3500 on 640 held-out frames of the four suites (0.76 at pixels,
+the 16x16 ceiling); BENCHMARKS.md, "Object model on a 16x16 grid".
 """
 
 from configs import common, sim_small
 
 
 def _grid16(c):
-    """The CPU-scale recipe: a 16x16 grid (the paper's) from a tiny ViT at 128 px."""
+    """The CPU-scale recipe: a 16x16 grid (the paper's) from a small ViT at 128 px."""
     c.objects.preset = "sim-lite"
     m = c.model
-    m.vision, m.image_size, m.patch_size = "vit-tiny-test", 128, 8
+    m.vision, m.image_size, m.patch_size = "vit-mini8", 128, 8
     d = c.data
     d.paths, d.resize = ("data/sim224",), True
     g = d.generate
     g.suites, g.demos_per_task, g.resolution = ("spatial", "object", "goal", "long"), 4, 224
     t = c.train
-    t.batch_size, t.steps, t.warmup, t.lr, t.ckpt_every = 32, 5000, 100, 1e-3, 1000
+    t.batch_size, t.steps, t.warmup, t.lr, t.ckpt_every = 32, 3500, 100, 1e-3, 1000
 
 
 def get_config(arg: str = ""):

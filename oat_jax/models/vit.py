@@ -106,6 +106,9 @@ VARIANTS: dict[str, ViTConfig] = {
     # Small models trained from scratch (timm vit_small/tiny_patch16_224 shapes).
     "vit-s16": ViTConfig(width=384, depth=12, num_heads=6, mlp_dim=1536, patch_size=16),
     "vit-ti16": ViTConfig(width=192, depth=12, num_heads=3, mlp_dim=768, patch_size=16),
+    # Helper encoder at CPU scale: 8 px patches (16x16 grid at 128 px), 4 blocks, 64 wide.
+    "vit-mini8": ViTConfig(width=64, depth=4, num_heads=2, mlp_dim=256, patch_size=8,
+                           image_size=128),
     # CPU tests: 8x8 grid of 8 px patches, with registers and LayerScale to exercise both.
     "vit-tiny-test": ViTConfig(
         width=32, depth=2, num_heads=2, mlp_dim=64, patch_size=8, image_size=64,
