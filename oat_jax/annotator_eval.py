@@ -315,42 +315,54 @@ def _episode_se(values: np.ndarray, frame: np.ndarray) -> float:
     """Standard error of the mean over episodes (file, demo) of their per-frame means: the
     frames of one episode are correlated, so episodes are the independent samples."""
     values = np.asarray(values, np.float64)
-    keys = [(int(f), int(d)) for f, d, _ in frame]
-    means = [_nanmean(values[[k == e for k in keys]]) for e in sorted(set(keys))]
-    means = np.asarray([m for m in means if m == m])
+    _, episode = np.unique(frame[:, :2], axis=0, return_inverse=True)
+    means = np.asarray([_nanmean(values[episode.reshape(-1) == e])
+                        for e in range(episode.max() + 1)])
+    means = means[~np.isnan(means)]
     return float(means.std(ddof=1) / np.sqrt(len(means))) if len(means) > 1 else float("nan")
 
 
-def score(frames: HeldoutFrames, pred: Predictions, patch_size: int) -> dict[str, Any]:
-    """The metrics of predictions on frames (module docstring); per-frame values under
-    'per_frame'."""
+def _mask_scores(frames: HeldoutFrames, pred: Predictions, patch_size: int
+                 ) -> dict[str, np.ndarray]:
+    """Per-frame FG-ARI / mBO at pixels and at the patch grid, (F,) float64 (NaN: none)."""
     n, s = len(frames), frames.images.shape[1]
     true_px = frames.labels.reshape(n, s * s)
     pred_px = pred.pixel_labels.reshape(n, s * s)
     true_patch = sm.labels_to_patches(frames.labels, patch_size)
     bg = hdf5.SEG_BACKGROUND
-    ari = sm.fg_ari(true_px, pred_px, ignore_label=bg)
-    bo = sm.mbo(true_px, pred_px, ignore_label=bg)
-    ari_p = sm.fg_ari(true_patch, pred.masks, ignore_label=bg)
-    bo_p = sm.mbo(true_patch, pred.masks, ignore_label=bg)
+    return {"fg_ari": sm.fg_ari(true_px, pred_px, ignore_label=bg),
+            "mbo": sm.mbo(true_px, pred_px, ignore_label=bg),
+            "fg_ari_patch": sm.fg_ari(true_patch, pred.masks, ignore_label=bg),
+            "mbo_patch": sm.mbo(true_patch, pred.masks, ignore_label=bg)}
 
+
+def _summary(per: dict[str, np.ndarray], frames: HeldoutFrames, pred: Predictions,
+             patch_size: int) -> dict[str, Any]:
+    """Means (and episode SEs) of the per-frame mask scores, and the gripper metrics."""
+    s = frames.images.shape[1]
+    out: dict[str, Any] = {k: _nanmean(v) for k, v in per.items()}
+    out.update(fg_ari_se=_episode_se(per["fg_ari"], frames.frame),
+               fg_ari_patch_se=_episode_se(per["fg_ari_patch"], frames.frame),
+               frames_with_foreground=int(np.sum(~np.isnan(per["fg_ari"]))))
     box = (sm.PAPER_BOX[0] * s / PAPER_SIDE, sm.PAPER_BOX[1] * s / PAPER_SIDE)
     kp = sm.keypoint_metrics(pred.keypoints[:, :2], pred.keypoints[:, 2] > 0.5,
                              frames.keypoints[:, :2], frames.keypoints[:, 2] > 0.5,
                              patch_size, box=box)
-    err = np.linalg.norm(pred.keypoints[:, :2].astype(np.float64)
-                         - frames.keypoints[:, :2], axis=-1)
-    out: dict[str, Any] = {
-        "fg_ari": _nanmean(ari), "mbo": _nanmean(bo),
-        "fg_ari_patch": _nanmean(ari_p), "mbo_patch": _nanmean(bo_p),
-        "fg_ari_se": _episode_se(ari, frames.frame), "fg_ari_patch_se": _episode_se(
-            ari_p, frames.frame),
-        "frames_with_foreground": int(np.sum(~np.isnan(ari))),
-    }
     out.update({f"gripper_{k}": v for k, v in kp.items()})
     out["gripper_mean_px_err_224"] = kp["mean_px_err"] * PAPER_SIDE / s
-    out["per_frame"] = {"frame": frames.frame.tolist(), "fg_ari": ari.tolist(),
-                        "mbo": bo.tolist(), "fg_ari_patch": ari_p.tolist(),
+    return out
+
+
+def score(frames: HeldoutFrames, pred: Predictions, patch_size: int,
+          per: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """The metrics of predictions on frames (module docstring); per-frame values under
+    'per_frame'. per: `_mask_scores` of these frames, if already computed."""
+    per = _mask_scores(frames, pred, patch_size) if per is None else per
+    out = _summary(per, frames, pred, patch_size)
+    err = np.linalg.norm(pred.keypoints[:, :2].astype(np.float64)
+                         - frames.keypoints[:, :2], axis=-1)
+    out["per_frame"] = {"frame": frames.frame.tolist(), "fg_ari": per["fg_ari"].tolist(),
+                        "mbo": per["mbo"].tolist(), "fg_ari_patch": per["fg_ari_patch"].tolist(),
                         "gripper_px_err": err.tolist()}
     return out
 
@@ -378,14 +390,16 @@ def evaluate_frames(annotator: AnyAnnotator, frames: HeldoutFrames, *, batch_siz
     s = frames.images.shape[1]
     g, p = grid_of(annotator, s)
     pred = predict(annotator, frames, batch_size, progress=progress)
-    out = score(frames, pred, p)
+    per = _mask_scores(frames, pred, p)   # once; summarised overall and per suite
+    out = score(frames, pred, p, per)
     suites = np.asarray(suite_of_files(frames.files), dtype=object)
     if len(set(suites)) > 1:
         of_frame = suites[frames.frame[:, 0]]
         out["per_suite"] = {}
         for name in sorted(set(of_frame)):
             idx = np.flatnonzero(of_frame == name)
-            m = score(frames.take(idx), pred.take(idx), p)
+            m = _summary({k: v[idx] for k, v in per.items()}, frames.take(idx),
+                         pred.take(idx), p)
             out["per_suite"][name or "."] = {**{k: m[k] for _, k in SUITE_COLUMNS},
                                              "n_frames": int(len(idx))}
     out.update(annotator=_annotator_name(annotator), n_files=len(frames.files),
