@@ -5,7 +5,8 @@
   (hand-computed crossing), the success table (binomial SE with one seed, SE over seeds with
   two, at the last step every seed has), visual tokens from the logged throughputs.
 - The driver's validation and plan (no subprocess).
-- End to end on CPU (slow, ~80 s): configs/tiny.py on data/sim_tiny, two variants trained by
+- End to end on CPU (slow, ~80 s): configs/tiny.py on a hand-made LIBERO-schema set
+  (train_testlib.write_dataset: no simulator rollouts to generate), two variants trained by
   train.py subprocesses, every checkpoint evaluated with one compiled rollout per run; the
   rows and the report equal values recomputed here from the raw report.json / metrics.jsonl;
   a second call adds nothing; a call over budget skips its run and says so; pruning keeps
@@ -25,6 +26,9 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 from experiments import report, sim_claims  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import train_testlib as tl  # noqa: E402
 
 
 def _write_jsonl(path, rows):
@@ -185,11 +189,14 @@ def test_driver_end_to_end_two_variants_resumable(tmp_path, monkeypatch):
     fast = " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + fast)
     out = tmp_path / "claims"
+    # a hand-made training set: generating data/sim_tiny on a clean clone costs ~2.5 min
+    data = tl.write_dataset(str(tmp_path / "data"))
     args = ["--config=configs/tiny.py", "--variants=patches,oat", "--seeds=0", "--steps=4",
             "--eval_every=2", "--episodes_per_task=1", "--tasks=spatial/0,spatial/1",
             "--max_eval_steps=3", f"--out={out}", "--set", "train.batch_size=4",
             "--set", "train.warmup=1", "--set", "train.log_every=1",
-            "--set", "train.compile_fast=True", "--set", "data.read_threads=1"]
+            "--set", "train.compile_fast=True", "--set", "data.read_threads=1",
+            "--set", f"data.paths=('{data}',)", "--set", "data.generate.enabled=False"]
     status = sim_claims.main(args)
     assert status["complete"] and not status["failed"] and not status["skipped"]
     for name in ("patches-s0", "oat-s0"):

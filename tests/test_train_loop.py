@@ -124,7 +124,7 @@ def test_configs_build_and_variants():
     for name, arg in [("tiny", ""), ("sim_small", ""), ("openvla_7b", ""),
                       ("openvla_7b", "lora"), ("oat_7b", ""), ("oat_7b", "lora,grid5"),
                       ("objects_sim", ""), ("gripper_sim", ""), ("gripper_sim", "pixels224"),
-                      ("objects_sim", "grid16")]:
+                      ("objects_sim", "grid16"), ("sim_cpu", ""), ("sim_cpu", "patches")]:
         c = tl.load_config(name, arg)
         assert c.stage in loop.STAGES, name
         VLAConfig.from_config({**c.model.to_dict(), "attention_impl": None})
@@ -137,6 +137,10 @@ def test_configs_build_and_variants():
     c = tl.load_config("objects_sim", "grid16")    # a 16x16 grid from 224-px data, resized
     assert loop.annotator_model(c).head.decoder.num_patches == 256
     assert (c.data.resize, c.data.generate.resolution) == (True, 224)
+    # the CPU-scale claims config: the paper's 256 patches at 64 px (4 px patches)
+    c = tl.load_config("sim_cpu", "patches")
+    cfg = VLAConfig.from_config({**c.model.to_dict(), "attention_impl": None})
+    assert (c.model.image_size // cfg.featurizer.patch_size) ** 2 == 256
 
 
 @pytest.mark.slow

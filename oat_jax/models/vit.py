@@ -109,6 +109,10 @@ VARIANTS: dict[str, ViTConfig] = {
     # Helper encoder at CPU scale: 8 px patches (16x16 grid at 128 px), 4 blocks, 64 wide.
     "vit-mini8": ViTConfig(width=64, depth=4, num_heads=2, mlp_dim=256, patch_size=8,
                            image_size=128),
+    # CPU-scale claims experiment: 4 px patches, so 64 px gives the paper's 256 patches
+    # (16x16) at a cost small beside the LLM's, as DINOv2+SigLIP is beside Llama-2-7B.
+    "vit-nano4": ViTConfig(width=32, depth=2, num_heads=2, mlp_dim=128, patch_size=4,
+                           image_size=64),
     # CPU tests: 8x8 grid of 8 px patches, with registers and LayerScale to exercise both.
     "vit-tiny-test": ViTConfig(
         width=32, depth=2, num_heads=2, mlp_dim=64, patch_size=8, image_size=64,

@@ -1,0 +1,41 @@
+"""Oat-VLA vs the 256-patch baseline at CPU scale: the paper's token counts, a tiny model.
+
+    python experiments/sim_claims.py --config=configs/sim_cpu.py --variants=patches,oat \
+        --seeds=0 --steps=1200 --eval_every=600 --episodes_per_task=5 --suites=spatial \
+        --eval_batch_size=50 --out=runs/claims_cpu256
+    python experiments/report.py --results=runs/claims_cpu256
+
+The paper's token counts on a 2-core CPU: a 2-block, 32-wide ViT on 4 px patches, so a 64 px
+frame gives OpenVLA's 256 patch tokens (`:patches`) against Oat's 16 (7 oracle object masks
++ the 3x3 grid at the simulator's gripper keypoint); a 4-layer, 128-wide Llama that, as
+Llama-2-7B does in OpenVLA, costs far more than the ViT. Full fine-tuning from random init
+in float32, AdamW 1e-3, cosine, batch 16. Data: the spatial suite, 20 scripted demos per
+task at 64 px (`data/sim_cpu20`, generated on first use, ~10 min on 2 cores).
+
+Expect (measured, docs/results.md "CPU scale"): see the table there; oat's step is several
+times cheaper than patches' at equal batch, since the LLM sees ~46 instead of ~286 tokens.
+"""
+
+from configs import common
+
+
+def get_config(arg: str = ""):
+    c = common.base()
+    m = c.model
+    m.vision, m.image_size, m.patch_size = "vit-nano4", 64, 4   # 16x16 = 256 patches
+    m.llm, m.vocab_size = "llama-mini", 0
+    m.visual_tokenizer = "oat"
+    m.dtype = m.param_dtype = "float32"
+
+    d = c.data
+    d.paths = ("data/sim_cpu20",)
+    d.masks = d.keypoints = "oracle"
+    g = d.generate
+    g.enabled, g.suites, g.demos_per_task, g.seed, g.batch_size = True, ("spatial",), 20, 1, 64
+
+    t = c.train
+    t.batch_size, t.steps = 16, 1200
+    t.lr, t.schedule, t.warmup, t.end_lr_ratio = 1e-3, "cosine", 50, 0.1
+    t.log_every, t.ckpt_every, t.keep = 20, 600, 2
+    common.apply_variants(c, arg, common.ABLATIONS)
+    return c
