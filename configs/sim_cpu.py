@@ -1,7 +1,7 @@
 """Oat-VLA vs the 256-patch baseline at CPU scale: the paper's token counts, a tiny model.
 
     python experiments/sim_claims.py --config=configs/sim_cpu.py --variants=patches,oat \
-        --seeds=0 --steps=1200 --eval_every=600 --episodes_per_task=5 --suites=spatial \
+        --seeds=0,1,2 --steps=1200 --eval_every=600 --episodes_per_task=5 --suites=spatial \
         --eval_batch_size=50 --out=runs/claims_cpu256
     python experiments/report.py --results=runs/claims_cpu256
 
@@ -10,10 +10,12 @@ frame gives OpenVLA's 256 patch tokens (`:patches`) against Oat's 16 (7 oracle o
 + the 3x3 grid at the simulator's gripper keypoint); a 4-layer, 128-wide Llama that, as
 Llama-2-7B does in OpenVLA, costs far more than the ViT. Full fine-tuning from random init
 in float32, AdamW 1e-3, cosine, batch 16. Data: the spatial suite, 20 scripted demos per
-task at 64 px (`data/sim_cpu20`, generated on first use, ~10 min on 2 cores).
+task at 64 px (`data/sim_cpu20`, generated on first use, ~4 min on 2 cores).
 
-Expect (measured, docs/results.md "CPU scale"): see the table there; oat's step is several
-times cheaper than patches' at equal batch, since the LLM sees ~46 instead of ~286 tokens.
+Expect (measured, 3 seeds, docs/results.md "CPU scale"): oat 86.8 vs patches 19.5 samples/s
+(the LLM sees 64 instead of 304 tokens per sample), final training action-token accuracy
+0.609 vs 0.580, oat reaching patches' final accuracy in 97 s of patches' 996 s (ratio 0.10);
+closed-loop success 0/150 for both at this size. ~35 min per seed on 2 cores with the evals.
 """
 
 from configs import common
