@@ -27,8 +27,7 @@ if ROOT not in sys.path:
 
 from experiments import report, sim_claims  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import train_testlib as tl  # noqa: E402
+import train_testlib as tl  # noqa: E402  (tests/ is on sys.path under pytest, as elsewhere)
 
 
 def _write_jsonl(path, rows):

@@ -110,8 +110,7 @@ VARIANTS: dict[str, LlamaConfig] = {
                                num_kv_heads=8, intermediate_size=1408, max_positions=1024),
     # CPU-scale claims experiment: the LLM dominates the step, as Llama-2-7B does in OpenVLA.
     "llama-mini": LlamaConfig(vocab_size=32064, hidden_size=128, num_layers=4, num_heads=4,
-                              num_kv_heads=4, intermediate_size=384, max_positions=512,
-                              dtype="float32"),
+                              num_kv_heads=4, intermediate_size=384, max_positions=512),
     "llama-tiny-test": LlamaConfig(vocab_size=256, hidden_size=32, num_layers=2, num_heads=4,
                                    num_kv_heads=2, intermediate_size=64, max_positions=128,
                                    dtype="float32"),
