@@ -386,9 +386,14 @@ def _stop(p: subprocess.Popen, grace: float = GRACE_S) -> None:
             continue
 
 
-def _die_with_parent() -> None:
-    """In the child (Linux): SIGKILL it when the driver dies, even by SIGKILL, so no run is
-    left holding the accelerator."""
+def _child_setup() -> None:
+    """In the child: SIGINT back to its default, and (Linux) SIGKILL it when the driver dies,
+    even by SIGKILL, so no run is left holding the accelerator.
+
+    A driver started in the background (`nohup ... &`, `setsid`) inherits SIGINT ignored and
+    passes that on to its children, so `_stop`'s SIGINT would do nothing and every stop would
+    end in SIGKILL, with train.py's checkpointer never closed."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
     try:
         import ctypes
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)   # PR_SET_PDEATHSIG
@@ -407,7 +412,7 @@ def run_process(cmd: Sequence[str], log_path: str, deadline: float | None,
         log.flush()
         p = subprocess.Popen(list(cmd), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
                              env=dict(env), start_new_session=True,
-                             preexec_fn=_die_with_parent)
+                             preexec_fn=_child_setup)
         timed_out = False
         try:
             p.wait(None if deadline is None else max(0.0, deadline - time.time()))

@@ -16,7 +16,9 @@
 import json
 import math
 import os
+import signal
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -171,6 +173,24 @@ def test_driver_validates_before_running(tmp_path, capsys):
                       (["--variants=oat", "--set", "train.batch_size=x"], "batch_size")):
         with pytest.raises(SystemExit, match=says):
             sim_claims.main(base + bad + ["--dry_run"])
+
+
+def test_deadline_stop_is_a_sigint_even_when_the_driver_ignores_it(tmp_path):
+    """A driver started with `nohup ... &` ignores SIGINT; its child must not inherit that,
+    or the stop at the deadline skips train.py's clean shutdown and ends in SIGKILL."""
+    child = ("import time\ntry:\n    print('started', flush=True); time.sleep(60)\n"
+             "except KeyboardInterrupt:\n    print('clean stop', flush=True); raise SystemExit(3)")
+    log = str(tmp_path / "child.log")
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        done = sim_claims.run_process([sys.executable, "-c", child], log, time.time() + 2.0,
+                                      dict(os.environ), grace=30.0)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    text = open(log).read()
+    assert done.timed_out and "started" in text
+    assert "clean stop" in text and done.rc == 3, (done, text)   # SIGKILL would give rc -9
+    assert done.wall_s < 30.0                                   # did not wait out the grace
 
 
 def _recomputed_suite_rates(report_json: dict) -> dict[str, float]:
