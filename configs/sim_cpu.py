@@ -16,8 +16,9 @@ Expect (measured, 3 seeds, docs/results.md "CPU scale"): oat 86.8 vs patches 19.
 (the LLM sees 64 instead of 304 tokens per sample), final training action-token accuracy
 0.609 vs 0.580, oat reaching patches' final accuracy in 97 s of patches' 996 s (ratio 0.10);
 closed-loop success 0/150 for both at this size. ~35 min per seed on 2 cores with the evals.
-With `--variants=oat --steps=8000 --eval_every=1000` (new --out): 2-8 % spatial success from
-step 5000 on (1 seed); patches with `--steps=2000` (the same ~1,700 s): 0/50. With
+With `--variants=oat --steps=8000 --eval_every=1000` (new --out): 7.3 ± 1.3 % spatial success
+at step 8000 (3 seeds, 11/150; from step 5000 on in every seed), `single` the same way 0/400;
+patches with `--steps=2000` (oat's ~1,500-1,700 s): 0/50. With
 `--variants=single,objects_only,attnpool,grid5,slots15`: accuracy 0.570 for single (as
 patches), 0.600-0.606 for the rest; 0/50 success each at 1200 steps.
 """
