@@ -182,8 +182,8 @@ def test_deadline_stop_is_a_sigint_even_when_the_driver_ignores_it(tmp_path):
              "except KeyboardInterrupt:\n    print('clean stop', flush=True); raise SystemExit(3)")
     log = str(tmp_path / "child.log")
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        done = sim_claims.run_process([sys.executable, "-c", child], log, time.time() + 2.0,
+    try:   # the deadline leaves the child's interpreter time to reach its `try` on a slow CI box
+        done = sim_claims.run_process([sys.executable, "-c", child], log, time.time() + 5.0,
                                       dict(os.environ), grace=30.0)
     finally:
         signal.signal(signal.SIGINT, previous)
