@@ -2,6 +2,7 @@
 
     python train.py --config=configs/gripper_sim.py --workdir=runs/gripper_sim
     python train.py --config=configs/gripper_sim.py:pixels224 --workdir=runs/gripper224
+    python train.py --config=configs/gripper_sim.py:cpu64 --workdir=runs/gripper_cpu64
 
 Default: a ViT-S/16 at 128 px (the `sim_small` VLA's input) feeding `models/gripper.py`'s
 'sim' detector (patch heatmap + sub-patch offsets + pixel stem), trained on the simulator's
@@ -19,9 +20,18 @@ Expect (measured on the 2-core CPU machine, 19 min, BENCHMARKS.md): training `px
 --seed=7`, then `python -m oat_jax.annotator_eval --gripper=runs/gripper224
 --data=data/heldout224 --episodes_per_task=1 --frames_per_episode=16 --out=DIR`) IoU > 0.8
 of the 64x32 box on 97 % of 640 frames, mean error 1.4 px.
+
+`:cpu64`: the helper of `configs/sim_cpu.py` (its spatial demos, its 64 px frames and 16x16
+grid of 4 px patches), the 'pixels' CNN, AdamW 1e-3, batch 32, 1000 steps (~10 min on 2
+shared cores). Expect (measured): training `patch_acc` 0.94, `px_err` 0.41; on 320 held-out
+frames (`python -m oat_jax.sim.generate --suites=spatial --demos_per_task=2 --resolution=64
+--out=data/heldout64 --seed=7 --videos=0`, then `python -m oat_jax.annotator_eval
+--gripper=runs/gripper_cpu64 --data=data/heldout64 --episodes_per_task=2
+--frames_per_episode=16 --out=DIR`) IoU > 0.8 of the 64x32 box on 96.9 %, mean error 0.44 px
+at 64 px, the keypoint's patch right on 86 % and within one patch on 100 %.
 """
 
-from configs import common, sim_small
+from configs import common, sim_cpu, sim_small
 
 
 def _pixels224(c):
@@ -34,6 +44,18 @@ def _pixels224(c):
     t.batch_size, t.steps, t.warmup, t.lr, t.ckpt_every = 32, 3000, 100, 1e-3, 1000
 
 
+def _cpu64(c):
+    """The helper of `configs/sim_cpu.py`: the 'pixels' CNN on its 16x16 grid (4 px
+    patches) at 64 px, trained on that config's spatial demos (`data/sim_cpu20`)."""
+    c.gripper.preset = "pixels"
+    c.model.vision, c.model.image_size, c.model.patch_size = "vit-nano4", 64, 4
+    vla = sim_cpu.get_config().data     # its dataset, read as it reads it
+    for k in ("paths", "generate", "image_aug", "num_workers", "read_threads"):
+        c.data[k] = vla[k]
+    t = c.train
+    t.batch_size, t.steps, t.warmup, t.lr, t.ckpt_every = 32, 1000, 100, 1e-3, 1000
+
+
 def get_config(arg: str = ""):
     c = sim_small.get_config("")
     c.stage = "gripper"
@@ -41,5 +63,5 @@ def get_config(arg: str = ""):
     c.model.dtype = "float32"
     c.data.masks = "none"
     c.data.keypoints = "oracle"
-    common.apply_variants(c, arg, {"pixels224": _pixels224})
+    common.apply_variants(c, arg, {"pixels224": _pixels224, "cpu64": _cpu64})
     return c

@@ -2,6 +2,7 @@
 
     python train.py --config=configs/objects_sim.py --workdir=runs/objects
     python train.py --config=configs/objects_sim.py:grid16 --workdir=runs/objects16   # CPU
+    python train.py --config=configs/objects_sim.py:cpu64 --workdir=runs/objects_cpu64
 
 A ViT-S/16 at 128 px and `models/slots.py`'s 'sim' object model (7 slots), trained together
 from scratch on the simulator's images. Loss: reconstruction of the patch pixels
@@ -29,9 +30,17 @@ use, 4 per task, shared with `gripper_sim.py:pixels224`), batch 32, AdamW 1e-3, 
 Expect (measured on the 2-core CPU machine, ~1 h): FG-ARI at the patch grid 0.82 after 1000
 steps, 0.906 +- 0.009 after 3500 on 640 held-out frames of the four suites (0.76 at pixels,
 the 16x16 ceiling); BENCHMARKS.md, "Object model on a 16x16 grid".
+
+`:cpu64`: the helper of `configs/sim_cpu.py` (its spatial demos, 64 px frames, 16x16 grid of
+4 px patches from its 2-block `vit-nano4`), the 'sim-lite' head, batch 32, AdamW 1e-3,
+2000 steps (~25 min on 2 cores shared with a VLA run). Expect (measured): on 320 held-out
+spatial frames (`data/heldout64`, see `gripper_sim.py:cpu64`; `python -m
+oat_jax.annotator_eval --objects=runs/objects_cpu64 --data=data/heldout64
+--episodes_per_task=2 --frames_per_episode=16 --out=DIR`) FG-ARI 0.953 +- 0.006 at the patch
+grid (0.939 after 1000 steps), 0.868 at pixels (the oracle's 16x16 masks: 0.863).
 """
 
-from configs import common, sim_small
+from configs import common, sim_cpu, sim_small
 
 
 def _grid16(c):
@@ -47,6 +56,19 @@ def _grid16(c):
     t.batch_size, t.steps, t.warmup, t.lr, t.ckpt_every = 32, 3500, 100, 1e-3, 1000
 
 
+def _cpu64(c):
+    """The helper of `configs/sim_cpu.py`: its 16x16 grid (4 px patches) at 64 px, trained
+    on that config's spatial demos (`data/sim_cpu20`)."""
+    c.objects.preset = "sim-lite"
+    m = c.model
+    m.vision, m.image_size, m.patch_size = "vit-nano4", 64, 4
+    vla = sim_cpu.get_config().data     # its dataset, read as it reads it
+    for k in ("paths", "generate", "image_aug", "num_workers", "read_threads"):
+        c.data[k] = vla[k]
+    t = c.train
+    t.batch_size, t.steps, t.warmup, t.lr, t.ckpt_every = 32, 2000, 100, 1e-3, 1000
+
+
 def get_config(arg: str = ""):
     c = sim_small.get_config("")
     c.stage = "objects"
@@ -58,5 +80,5 @@ def get_config(arg: str = ""):
     c.data.masks = "oracle"      # the label masks mask_loss reads
     t = c.train
     t.lr, t.warmup, t.steps, t.batch_size = 4e-4, 1_000, 50_000, 64
-    common.apply_variants(c, arg, {"grid16": _grid16})
+    common.apply_variants(c, arg, {"grid16": _grid16, "cpu64": _cpu64})
     return c

@@ -124,7 +124,8 @@ def test_configs_build_and_variants():
     for name, arg in [("tiny", ""), ("sim_small", ""), ("openvla_7b", ""),
                       ("openvla_7b", "lora"), ("oat_7b", ""), ("oat_7b", "lora,grid5"),
                       ("objects_sim", ""), ("gripper_sim", ""), ("gripper_sim", "pixels224"),
-                      ("objects_sim", "grid16"), ("sim_cpu", ""), ("sim_cpu", "patches")]:
+                      ("objects_sim", "grid16"), ("sim_cpu", ""), ("sim_cpu", "patches"),
+                      ("objects_sim", "cpu64"), ("gripper_sim", "cpu64")]:
         c = tl.load_config(name, arg)
         assert c.stage in loop.STAGES, name
         VLAConfig.from_config({**c.model.to_dict(), "attention_impl": None})
@@ -141,6 +142,12 @@ def test_configs_build_and_variants():
     c = tl.load_config("sim_cpu", "patches")
     cfg = VLAConfig.from_config({**c.model.to_dict(), "attention_impl": None})
     assert (c.model.image_size // cfg.featurizer.patch_size) ** 2 == 256
+    # its helpers see its frames (same data, size) and see them on its 16x16 grid
+    for name in ("objects_sim", "gripper_sim"):
+        h = tl.load_config(name, "cpu64")
+        assert h.data.paths == c.data.paths and h.data.generate == c.data.generate, name
+        assert h.model.image_size // h.model.patch_size == 16, name
+    assert loop.annotator_model(tl.load_config("objects_sim", "cpu64")).head.decoder.num_patches == 256
 
 
 @pytest.mark.slow
