@@ -1,7 +1,7 @@
 """Report of a `sim_claims.py` experiment: curves, the paper-format table, the wall-time ratio.
 
     python experiments/report.py --results=runs/claims [--out=runs/claims/report] \
-        [--baseline=patches] [--image_prefix=results/]
+        [--baseline=patches] [--smooth_logs=10] [--image_prefix=results/]
 
 Reads `<results>/results.jsonl` (one row per run and checkpoint step) and each run's
 `<results>/runs/<run>/metrics.jsonl` and `config.json`, and writes under --out:
@@ -18,13 +18,18 @@ Definitions:
   interval steps / `steps_per_s`, i.e. time spent in training steps (host syncs, input
   waits and checkpoint saves included; start-up and compile not; a resumed run counts the
   intervals of the attempt that reached each step). Seeds are averaged at equal steps.
+- Accuracy curve of a run: at each logged point the trailing mean of its last
+  `--smooth_logs` logged accuracies (fewer at the start; 1: the raw logs). Each log is one
+  interval's training batches, noisy at small batch, and a first crossing of the raw curve
+  can come from one lucky log (a baseline then "reaches" its own final accuracy well before
+  its end). Plots, targets and times all use the smoothed curves.
 - Success of a variant (the table): at its last checkpoint evaluated for all its seeds;
   per suite the mean of its tasks' rates (LIBERO's convention). ± is the binomial SE over
   episodes (`evaluate.summarize`: sqrt(sum_i se_i^2) / tasks) with one seed, the SE over
   seeds (sample std / sqrt(seeds)) with several.
 - Time to the baseline's accuracy (the issue's goal: <= 1 / 2.5 of the baseline's wall
   time): target = the baseline's final action-token accuracy (the last point of its
-  seed-mean curve: the seed mean at the last step all its seeds logged); a variant's time
+  smoothed seed-mean curve: the seed mean at the last step all its seeds logged); a variant's time
   = the first wall time where its seed-mean curve reaches the target, linearly
   interpolated between logged points; ratio = that time / the baseline's total training
   wall time (the same curve's last point).
@@ -53,6 +58,7 @@ from oat_jax.train.metrics import JSONL, read_jsonl  # noqa: E402
 
 ACCURACY = "action_accuracy"
 GOAL_RATIO = 1 / 2.5
+SMOOTH_LOGS = 10       # trailing-mean window of the accuracy curves, in logged points
 SUITE_ORDER = ("spatial", "object", "goal", "long")     # oat_jax.sim.tasks.SUITES
 # The paper's ablation order first; anything else after, in order of appearance.
 VARIANT_ORDER = ("patches", "single", "objects_only", "attnpool", "oat", "grid5", "slots15")
@@ -83,6 +89,20 @@ def training_curve(rows: Sequence[dict]) -> dict[str, np.ndarray]:
         acc.append(float(r[ACCURACY]))
     return {"step": np.asarray(step, np.int64), "wall_s": np.asarray(wall, np.float64),
             "accuracy": np.asarray(acc, np.float64)}
+
+
+def smooth_curve(curve: dict[str, np.ndarray], logs: int) -> dict[str, np.ndarray]:
+    """`curve` with 'accuracy' (n,) replaced by its trailing mean over the last `logs`
+    points (the first points average what there is; logs=1 returns it unchanged)."""
+    if int(logs) != logs or logs < 1:
+        raise ValueError(f"smooth_logs must be an integer >= 1, got {logs!r}")
+    if logs == 1:
+        return curve
+    acc = np.asarray(curve["accuracy"], np.float64)
+    csum = np.concatenate([[0.0], np.cumsum(acc)])
+    end = np.arange(1, len(acc) + 1)
+    start = np.maximum(0, end - int(logs))
+    return dict(curve, accuracy=(csum[end] - csum[start]) / (end - start))
 
 
 @dataclasses.dataclass
@@ -216,7 +236,7 @@ def success_summary(runs: Sequence[RunData], suites: Sequence[str]) -> dict:
 
 
 def summarize(runs: dict[str, RunData], baseline: str = "patches",
-              goal_ratio: float = GOAL_RATIO) -> dict:
+              goal_ratio: float = GOAL_RATIO, smooth_logs: int = SMOOTH_LOGS) -> dict:
     variants = order_variants([r.variant for r in runs.values()])
     by_variant = {v: sorted((r for r in runs.values() if r.variant == v), key=lambda r: r.seed)
                   for v in variants}
@@ -226,16 +246,14 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
                      - set(suites))
     accuracy, success, training = {}, {}, {}
     for v, rs in by_variant.items():
-        with_curve = [r for r in rs if len(r.curve["step"])]
-        if with_curve:
-            m = mean_curve([r.curve for r in with_curve])
+        curves = [smooth_curve(r.curve, smooth_logs) for r in rs if len(r.curve["step"])]
+        if curves:
+            m = mean_curve(curves)
             accuracy[v] = {k: (x.tolist() if isinstance(x, np.ndarray) else x)
                            for k, x in m.items()}
-            accuracy[v]["final_accuracy"] = float(np.mean([r.curve["accuracy"][-1]
-                                                           for r in with_curve]))
-            accuracy[v]["final_wall_s"] = float(np.mean([r.curve["wall_s"][-1]
-                                                         for r in with_curve]))
-            accuracy[v]["final_step"] = int(min(r.curve["step"][-1] for r in with_curve))
+            accuracy[v]["final_accuracy"] = float(np.mean([c["accuracy"][-1] for c in curves]))
+            accuracy[v]["final_wall_s"] = float(np.mean([c["wall_s"][-1] for c in curves]))
+            accuracy[v]["final_step"] = int(min(c["step"][-1] for c in curves))
         success[v] = success_summary(rs, suites)
         sps = [r.samples_per_s for r in rs if r.samples_per_s]
         toks = {r.visual_tokens for r in rs if r.visual_tokens is not None}
@@ -243,7 +261,8 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
                        "samples_per_s": float(np.mean(sps)) if sps else None,
                        "visual_tokens": toks.pop() if len(toks) == 1 else None}
 
-    ratio: dict[str, Any] = {"baseline": baseline, "goal_ratio": goal_ratio}
+    ratio: dict[str, Any] = {"baseline": baseline, "goal_ratio": goal_ratio,
+                             "smooth_logs": int(smooth_logs)}
     if baseline in accuracy:
         b = accuracy[baseline]
         # Target and baseline time from the seed-mean curve's last point (= the seed means
@@ -298,7 +317,9 @@ def plot_accuracy(summary: dict, x: str, path: str) -> None:
         ax.axhline(r["target_accuracy"], color="gray", ls="--", lw=0.8,
                    label=f"{r['baseline']} final ({r['target_accuracy']:.3f})")
     ax.set_xlabel("training wall time (s)" if x == "wall_s" else "step")
-    ax.set_ylabel("action-token accuracy (train)")
+    k = r.get("smooth_logs", 1)
+    ax.set_ylabel("action-token accuracy (train)" if k == 1
+                  else f"action-token accuracy (train, mean of {k} logs)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -372,7 +393,8 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
     if "target_accuracy" in r:
         lines += [f"Training wall time to reach `{r['baseline']}`'s final action-token accuracy "
                   f"({r['target_accuracy']:.3f}, reached by `{r['baseline']}` after "
-                  f"{r['baseline_wall_s']:.1f} s); goal: ratio <= {r['goal_ratio']:.2f}:", "",
+                  f"{r['baseline_wall_s']:.1f} s; accuracy curves: trailing mean of "
+                  f"{r['smooth_logs']} logs); goal: ratio <= {r['goal_ratio']:.2f}:", "",
                   "| Method | samples/s | training wall (s) | time to target (s) | ratio | goal |",
                   "|---|---|---|---|---|---|"]
         for v, x in r["variants"].items():
@@ -396,12 +418,13 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
 
 
 def write_report(results_dir: str, out_dir: str, *, baseline: str = "patches",
-                 goal_ratio: float = GOAL_RATIO, image_prefix: str = "") -> dict:
+                 goal_ratio: float = GOAL_RATIO, smooth_logs: int = SMOOTH_LOGS,
+                 image_prefix: str = "") -> dict:
     """Writes the plots, summary.json and results.md under `out_dir`; returns the summary."""
     runs = load_runs(results_dir)
     if not runs:
         raise FileNotFoundError(f"no runs under {results_dir} (results.jsonl / runs/*/{JSONL})")
-    summary = summarize(runs, baseline, goal_ratio)
+    summary = summarize(runs, baseline, goal_ratio, smooth_logs)
     experiment = None
     epath = os.path.join(results_dir, "experiment.json")
     if os.path.exists(epath):
@@ -424,11 +447,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--out", default="", help="default <results>/report")
     p.add_argument("--baseline", default="patches")
     p.add_argument("--goal_ratio", type=float, default=GOAL_RATIO)
+    p.add_argument("--smooth_logs", type=int, default=SMOOTH_LOGS,
+                   help="trailing-mean window of the accuracy curves in logs (1: raw)")
     p.add_argument("--image_prefix", default="", help="prefix of the image links in results.md")
     a = p.parse_args(argv)
     out = a.out or os.path.join(a.results, "report")
+    if a.smooth_logs < 1:
+        p.error(f"--smooth_logs must be >= 1, got {a.smooth_logs}")
     summary = write_report(a.results, out, baseline=a.baseline, goal_ratio=a.goal_ratio,
-                           image_prefix=a.image_prefix)
+                           smooth_logs=a.smooth_logs, image_prefix=a.image_prefix)
     with open(os.path.join(out, "results.md")) as f:
         print(f.read())
     return summary

@@ -96,7 +96,7 @@ def handmade(tmp_path):
 
 def test_report_numbers_on_handmade_runs(handmade):
     root, rows = handmade
-    s = report.write_report(str(root), str(root / "report"))
+    s = report.write_report(str(root), str(root / "report"), smooth_logs=1)   # raw logs
 
     curve = report.training_curve(report.read_jsonl(str(root / "runs/patches-s0/metrics.jsonl")))
     np.testing.assert_allclose(curve["wall_s"], [10 / 1, 10 / 1 + 10 / 2,
@@ -149,6 +149,33 @@ def test_report_numbers_on_handmade_runs(handmade):
         assert (root / "report" / png).read_bytes()[:4] == b"\x89PNG"
     assert json.loads((root / "report" / "summary.json").read_text())["variants"] == [
         "patches", "oat"]
+
+
+def test_report_smooths_accuracy_with_a_trailing_mean(handmade):
+    root, _ = handmade
+    c = {"step": np.array([1, 2, 3, 4]), "wall_s": np.array([1.0, 2, 3, 4]),
+         "accuracy": np.array([0.2, 0.6, 0.4, 0.8])}
+    np.testing.assert_allclose(report.smooth_curve(c, 3)["accuracy"],
+                               [0.2, 0.4, 0.4, 0.6])            # (0.6 + 0.4 + 0.8) / 3
+    np.testing.assert_array_equal(report.smooth_curve(c, 1)["accuracy"], c["accuracy"])
+    for bad in (0, 1.5):
+        with pytest.raises(ValueError, match="smooth_logs"):
+            report.smooth_curve(c, bad)
+
+    s = report.write_report(str(root), str(root / "report"), smooth_logs=2)
+    # patches [0.2, 0.5, 0.7, 0.8] -> [0.2, 0.35, 0.6, 0.75]: target 0.75 at its end (45 s).
+    # oat s0 [0.6, 0.9, 0.95, 0.97] -> [0.6, 0.75, 0.925, 0.96], s1 [0.4, 0.9, 0.95, 0.99]
+    # -> [0.4, 0.65, 0.925, 0.97]; mean [0.5, 0.7, 0.925, 0.965] at wall 7.5, 15, 22.5, 30 s:
+    # crosses 0.75 at 15 + (0.75 - 0.7) / (0.925 - 0.7) * 7.5 = 16.667 s.
+    np.testing.assert_allclose(s["accuracy"]["oat"]["accuracy"], [0.5, 0.7, 0.925, 0.965])
+    r = s["time_to_baseline"]
+    assert r["smooth_logs"] == 2
+    assert r["target_accuracy"] == pytest.approx(0.75)
+    assert r["variants"]["oat"]["time_s"] == pytest.approx(15 + 0.05 / 0.225 * 7.5)
+    assert r["variants"]["patches"]["ratio"] == pytest.approx(1.0)
+    assert "trailing mean of 2 logs" in (root / "report" / "results.md").read_text()
+    with pytest.raises(SystemExit):
+        report.main([f"--results={root}", "--smooth_logs=0"])
 
 
 def test_driver_validates_before_running(tmp_path, capsys):
