@@ -29,8 +29,8 @@ Definitions:
   seeds (sample std / sqrt(seeds)) with several.
 - Time to the baseline's accuracy (the issue's goal: <= 1 / 2.5 of the baseline's wall
   time): target = the baseline's final action-token accuracy (the last point of its
-  smoothed seed-mean curve: the seed mean at the last step all its seeds logged); a variant's time
-  = the first wall time where its seed-mean curve reaches the target, linearly
+  smoothed seed-mean curve: the seed mean at the last step all its seeds logged); a
+  variant's time = the first wall time where its seed-mean curve reaches the target, linearly
   interpolated between logged points; ratio = that time / the baseline's total training
   wall time (the same curve's last point).
 """
@@ -317,7 +317,7 @@ def plot_accuracy(summary: dict, x: str, path: str) -> None:
         ax.axhline(r["target_accuracy"], color="gray", ls="--", lw=0.8,
                    label=f"{r['baseline']} final ({r['target_accuracy']:.3f})")
     ax.set_xlabel("training wall time (s)" if x == "wall_s" else "step")
-    k = r.get("smooth_logs", 1)
+    k = r["smooth_logs"]
     ax.set_ylabel("action-token accuracy (train)" if k == 1
                   else f"action-token accuracy (train, mean of {k} logs)")
     ax.grid(alpha=0.3)
