@@ -12,10 +12,11 @@ Llama-2-7B does in OpenVLA, costs far more than the ViT. Full fine-tuning from r
 in float32, AdamW 1e-3, cosine, batch 16. Data: the spatial suite, 20 scripted demos per
 task at 64 px (`data/sim_cpu20`, generated on first use, ~4 min on 2 cores).
 
-Expect (measured, 3 seeds, docs/results.md "CPU scale"): oat 86.8 vs patches 19.5 samples/s
+Expect (measured, 3 seeds, docs/results.md "CPU scale"): oat 111.6 vs patches 26.7 samples/s
 (the LLM sees 64 instead of 304 tokens per sample), final training action-token accuracy
-0.609 vs 0.580, oat reaching patches' final accuracy in 97 s of patches' 996 s (ratio 0.10);
-closed-loop success 0/150 for both at this size. ~35 min per seed on 2 cores with the evals.
+0.607 vs 0.581, oat reaching patches' final accuracy in 84 s of patches' 731 s (ratio 0.115
+on curves smoothed over 10 logs; 0.089 raw); closed-loop success 0/150 for both at this
+size. ~24-35 min per seed on 2 cores with the evals.
 With `--variants=oat --steps=8000 --eval_every=1000` (new --out): 7.3 ± 1.3 % spatial success
 at step 8000 (3 seeds, 11/150; from step 5000 on in every seed), `single` the same way 0/400;
 patches with `--steps=2000` (oat's ~1,500-1,700 s): 0/50. With
