@@ -25,8 +25,8 @@ patches), 0.600-0.606 for the rest; 0/50 success each at 1200 steps. At 8000 ste
 from step 5000 on: single 0/400, objects_only 27/800, attnpool 34/800 (oat 40/800), patches
 16/600 (3 seeds, ~75-95 min of training each). On the object suite (`data/sim_cpu20_object`,
 `--suites=object`, seeds 0-2): oat 53/600 against patches 8/600, time-to-target ratio 0.156.
-On goal (`data/sim_cpu20_goal`, `--suites=goal`, seeds 0-1): oat 36/400 against 30/400,
-ratio 0.140.
+On goal (`data/sim_cpu20_goal`, `--suites=goal`, seeds 0-2): oat 54/600 against 33/600,
+ratio 0.142.
 On the annotations of `objects_sim.py:cpu64` / `gripper_sim.py:cpu64` (`--set
 data.masks=dataset --set data.keypoints=dataset`, helpers in the eval loop:
 docs/results.md) oat at 8000 steps: 6/50, 11/200 from step 5000 on.
