@@ -26,7 +26,8 @@ from step 5000 on: single 0/400, objects_only 27/800, attnpool 34/800 (oat 40/80
 16/600 (3 seeds, ~75-95 min of training each). On the object suite (`data/sim_cpu20_object`,
 `--suites=object`, seeds 0-2): oat 53/600 against patches 8/600, time-to-target ratio 0.156.
 On goal (`data/sim_cpu20_goal`, `--suites=goal`, seeds 0-2): oat 54/600 against 33/600,
-ratio 0.142.
+ratio 0.142. On long (`data/sim_cpu20_long`, `--suites=long`, seed 0): ratio 0.096,
+oat 0/400 episodes in closed loop (all 8 checkpoints).
 On the annotations of `objects_sim.py:cpu64` / `gripper_sim.py:cpu64` (`--set
 data.masks=dataset --set data.keypoints=dataset`, helpers in the eval loop:
 docs/results.md) oat at 8000 steps: 6/50, 11/200 from step 5000 on.
