@@ -5,12 +5,12 @@
         --episodes_per_task=50
     python eval.py --policy=expert --suites=spatial --episodes_per_task=50
 
-Every episode starts from its task's fixed eval initial state; chunks of `--batch_size`
-envs run as one jitted call each (render -> policy -> physics per control step, sharded
-over the local devices) until success or the task's horizon (`oat_jax/evaluate.py`).
-Prints a success table (per task, per suite, overall, with binomial standard errors) and
-env-steps/s; writes `report.json` and mp4s of the first `--videos_per_task` episodes of
-each task (frame | object masks + agent grid) under `--out`.
+Every episode starts from its task's fixed eval initial state; chunks of `--batch_size` envs
+run as one jitted call each (render -> policy -> physics per control step, sharded over the
+local devices) until success or the task's horizon (`oat_jax/evaluate.py`). Prints a success
+table (per task, per suite, overall, with binomial standard errors and subgoal rates) and
+env-steps/s; writes `report.json` and mp4s of the first `--videos_per_task` episodes of each
+task (frame | object masks + agent grid) under `--out`.
 
 Defaults: the checkpoint's training suites (`data.generate.suites` when train.py generated
 its data, else all four), 50 episodes per task on an accelerator and 2 on CPU (so the

@@ -691,14 +691,14 @@ def dataset_worker(job: dict) -> int:
 def result_row(job: dict, step: int, report: dict, wall_s: float, compiled: bool,
                report_path: str) -> dict:
     """One results.jsonl row from evaluate's report of checkpoint `step`."""
-    keep = ("success_rate", "se", "successes", "episodes", "tasks")
+    keep = ("success_rate", "se", "successes", "episodes", "tasks", "subgoal_rate")
     t = report["timing"]
     return {
         "run": job["run"], "variant": job["variant"], "seed": job["seed"], "step": step,
         "train_steps": job["train_steps"],
         "eval": {k: job["eval"][k] for k in EVAL_KEYS},
-        "suites": {s: {k: r[k] for k in keep} for s, r in report["suites"].items()},
-        "overall": {k: report["overall"][k] for k in keep},
+        "suites": {s: {k: r[k] for k in keep if k in r} for s, r in report["suites"].items()},
+        "overall": {k: report["overall"][k] for k in keep if k in report["overall"]},
         "tasks": {n: {"suite": r["suite"], "successes": r["successes"],
                       "episodes": r["episodes"]} for n, r in report["tasks"].items()},
         "timing": {"eval_wall_s": wall_s, "compile_s": t["compile_s"] if compiled else 0.0,

@@ -31,7 +31,8 @@ resize / crop (nearest); the keypoint is the env's projected TCP (`State.gripper
 and cropped like the image, valid if visible and inside the image.
 
 Outputs of `evaluate(..., out_dir)`: `report.json` (per task successes / rate / binomial SE,
-per suite and overall means, env-steps/s, compile time, seed, checkpoint, config), one mp4
+the subgoal rate (partial credit: the fraction of a task's goals reached at some step), per
+suite and overall means, env-steps/s, compile time, seed, checkpoint, config), one mp4
 per recorded episode under `videos/` (raw frame | object masks + agent grid), and
 `format_table(report)` for the console.
 """
@@ -398,6 +399,8 @@ class Rollout:
     limit)` with params = {'agent': agent.params, 'obs': annotator params or None} returns
     numpy arrays:
       success (B,) bool; steps (B,) int32 control steps taken; iterations () int32;
+      goals (B, G) bool, which of the task's goals held at some control step of the
+      episode (`State.goals` OR-ed over time; padding goals True);
       actions (T, B, 7) float32 and live (T, B) bool (env not done before step t);
       for the first `video_slots` envs: frames (T+1, V, S, S, 3) uint8, the observation at
       env time t (row `steps` is the final state; later rows repeat it), masks (T+1, V, N, K)
@@ -459,12 +462,15 @@ class Rollout:
             if v:
                 for k, x in self._video(params, s, obs).items():
                     buf[k] = buf[k].at[i].set(x)
-            return i + 1, env.step(s, action), carry, buf
+            s = env.step(s, action)
+            # a long task's first subgoal may be undone later: keep that it was reached
+            return i + 1, s, carry, dict(buf, goals=buf["goals"] | s.goals)
 
         def cond(c):
             return (c[0] < limit) & ~jnp.all(c[1].done)
 
         carry0 = agent.init(params["agent"], keys, s0)
+        buf["goals"] = s0.goals
         i, s, _, buf = jax.lax.while_loop(cond, body, (jnp.int32(0), s0, carry0, buf))
         if v:  # the final state, after each env's last action
             for k, x in self._video(params, s, None).items():
@@ -580,13 +586,15 @@ def plan_chunks(n_tasks: int, episodes: int, videos_per_task: int, batch: int
 
 @dataclasses.dataclass
 class Episodes:
-    """Raw results. success, steps: (n_tasks, n_episodes); actions[t][e]: (steps, 7) float32;
+    """Raw results. success, steps: (n_tasks, n_episodes); goals: (n_tasks, n_episodes, G)
+    bool, the goals reached at some step (`Rollout`); actions[t][e]: (steps, 7) float32;
     videos: {(task index, episode): {frames, masks?, keypoints?}} numpy, (steps + 1, ...);
     timing: compile_s, run_s, env_steps (control steps of real episodes), env_steps_per_s,
     slot_steps_per_s (every slot of every loop iteration, padding and finished envs too),
     chunks, batch_size, video_slots, devices, device_kind."""
     success: np.ndarray
     steps: np.ndarray
+    goals: np.ndarray
     actions: list[list[np.ndarray]]
     videos: dict[tuple[int, int], dict[str, np.ndarray]]
     timing: dict[str, Any]
@@ -641,6 +649,7 @@ def run_episodes(agent: Agent, spec: ObsSpec, settings: EvalSettings, *, annotat
 
     success = np.zeros((len(names), n_ep), bool)
     steps = np.zeros((len(names), n_ep), np.int32)
+    goals = np.zeros((len(names), n_ep, tasks.MAX_GOALS), bool)
     actions: list[list[Any]] = [[None] * n_ep for _ in names]
     videos: dict[tuple[int, int], dict[str, np.ndarray]] = {}
     def chunk_inputs(chunk):
@@ -673,6 +682,7 @@ def run_episodes(agent: Agent, spec: ObsSpec, settings: EvalSettings, *, annotat
             n = int(out["steps"][slot])
             success[job.task, job.episode] = out["success"][slot]
             steps[job.task, job.episode] = n
+            goals[job.task, job.episode] = out["goals"][slot]
             actions[job.task][job.episode] = out["actions"][:n, slot]
             env_steps += n
             if slot < v and job.episode < settings.videos_per_task:
@@ -689,7 +699,7 @@ def run_episodes(agent: Agent, spec: ObsSpec, settings: EvalSettings, *, annotat
               "chunks": len(chunks), "batch_size": rollout.batch, "video_slots": v,
               "devices": int(rollout.mesh.devices.size),
               "device_kind": rollout.mesh.devices.flat[0].device_kind}
-    return Episodes(success, steps, actions, videos, timing)
+    return Episodes(success, steps, goals, actions, videos, timing)
 
 
 # ============================================================================ reports
@@ -701,27 +711,45 @@ def binomial_se(successes: int, n: int) -> float:
 
 def _mean_of(rows: list[dict]) -> dict:
     """Mean of task rates; its SE treats tasks as independent: sqrt(sum_i se_i^2) / T."""
-    return {"tasks": len(rows), "episodes": int(sum(r["episodes"] for r in rows)),
-            "successes": int(sum(r["successes"] for r in rows)),
-            "success_rate": float(np.mean([r["success_rate"] for r in rows])),
-            "se": math.sqrt(sum(r["se"] ** 2 for r in rows)) / len(rows)}
+    out = {"tasks": len(rows), "episodes": int(sum(r["episodes"] for r in rows)),
+           "successes": int(sum(r["successes"] for r in rows)),
+           "success_rate": float(np.mean([r["success_rate"] for r in rows])),
+           "se": math.sqrt(sum(r["se"] ** 2 for r in rows)) / len(rows)}
+    if all("subgoal_rate" in r for r in rows):
+        out["subgoal_rate"] = float(np.mean([r["subgoal_rate"] for r in rows]))
+    return out
 
 
-def summarize(names: Sequence[str], success: np.ndarray, steps: np.ndarray) -> dict:
+def summarize(names: Sequence[str], success: np.ndarray, steps: np.ndarray,
+              goals: np.ndarray | None = None) -> dict:
     """{'tasks': per task row, 'suites': per suite mean, 'overall': mean over all tasks}.
 
     success, steps: (n_tasks, n_episodes). A task row: episodes, successes, success_rate,
     se (`binomial_se`), mean_steps, horizon, success_by_episode. Suite and overall rates
-    are means of their tasks' rates (LIBERO's convention), SE as `_mean_of`."""
+    are means of their tasks' rates (LIBERO's convention), SE as `_mean_of`.
+    goals: (n_tasks, n_episodes, >= G) bool, the goals reached at some step (`Episodes`);
+    adds to a task row subgoals (its G goals), subgoal_rates (G,) (the fraction of episodes
+    that reached goal g) and subgoal_rate (the mean fraction of its goals an episode
+    reached: partial credit on the long suite; equals success_rate for one-goal tasks),
+    and subgoal_rate to the suite and overall means."""
     success, steps = np.asarray(success, bool), np.asarray(steps)
+    if goals is not None:
+        goals = np.asarray(goals, bool)
+        if goals.shape[:2] != success.shape or goals.ndim != 3:
+            raise ValueError(f"goals must be {success.shape + ('G',)}; got {goals.shape}")
     rows = {}
-    for name, ok, n in zip(names, success, steps):
+    for i, (name, ok, n) in enumerate(zip(names, success, steps)):
         task = tasks.get(name)
         k, e = int(ok.sum()), len(ok)
         rows[name] = {"suite": task.suite, "instruction": task.instruction, "episodes": e,
                       "successes": k, "success_rate": k / e, "se": binomial_se(k, e),
                       "mean_steps": float(np.mean(n)), "horizon": task.horizon,
                       "success_by_episode": ok.astype(int).tolist()}
+        if goals is not None:
+            reached = goals[i, :, :len(task.goals)]
+            rows[name].update(subgoals=len(task.goals),
+                              subgoal_rates=reached.mean(0).tolist(),
+                              subgoal_rate=float(reached.mean()))
     suites = {s: _mean_of([r for r in rows.values() if r["suite"] == s])
               for s in dict.fromkeys(r["suite"] for r in rows.values())}
     return {"tasks": rows, "suites": suites, "overall": _mean_of(list(rows.values()))}
@@ -747,19 +775,23 @@ def compare_to_generation(report: dict, dataset_info: dict) -> list[str]:
 def format_table(report: dict) -> str:
     """The console table: one row per task, then per suite and overall, then speed."""
     gen = any("generation_success_rate" in r for r in report["tasks"].values())
+    sub = all("subgoal_rate" in r for r in report["tasks"].values())
     head = f"{'task':<11} {'success':>9} {'rate':>6} {'± se':>6} {'steps':>6}"
+    head += f" {'goals':>6}" if sub else ""
     lines = [head + ("  generation" if gen else "") + "  instruction"]
     for name, r in report["tasks"].items():
         line = (f"{name:<11} {r['successes']:>4}/{r['episodes']:<4} {r['success_rate']:>6.3f} "
                 f"{r['se']:>6.3f} {r['mean_steps']:>6.1f}")
+        line += f" {r['subgoal_rate']:>6.3f}" if sub else ""
         if gen:
             g = r.get("generation_success_rate")
             line += f"  {'-':>10}" if g is None else f"  {g:>6.3f}±{r['generation_se']:.2f}"
         lines.append(line + f"  {r['instruction'][:56]}")
     lines.append("")
     for s, r in list(report["suites"].items()) + [("overall", report["overall"])]:
+        goals = f"  goals {r['subgoal_rate']:.3f}" if "subgoal_rate" in r else ""
         lines.append(f"{s:<11} {r['successes']:>4}/{r['episodes']:<4} {r['success_rate']:>6.3f} "
-                     f"{r['se']:>6.3f}  ({r['tasks']} tasks)")
+                     f"{r['se']:>6.3f}  ({r['tasks']} tasks){goals}")
     t = report.get("timing")
     if t:
         lines.append(f"\n{t['env_steps_per_s']:.1f} env-steps/s: {t['env_steps']} control steps "
@@ -857,7 +889,7 @@ def evaluate(agent: Agent, spec: ObsSpec, settings: EvalSettings, out_dir: str |
     rollout = rollout or build_rollout(agent, spec, settings, annotator=annotator)
     episodes = run_episodes(agent, spec, settings, annotator=annotator, rollout=rollout,
                             progress=progress)
-    report = summarize(settings.tasks, episodes.success, episodes.steps)
+    report = summarize(settings.tasks, episodes.success, episodes.steps, episodes.goals)
     report.update(policy=agent.name, settings=dataclasses.asdict(settings),
                   obs=dataclasses.asdict(spec), timing=episodes.timing, **(info or {}))
     if dataset_info is not None:

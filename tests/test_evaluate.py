@@ -204,6 +204,28 @@ def test_summary_against_hand_computation():
     table = ev.format_table(r)
     assert "spatial/0" in table and "0.750" in table and "0.800" in table
     assert "differs from generation by > 3 SE: spatial/1" in table
+    assert "goals" not in table   # no subgoal columns without goals
+
+
+def test_subgoal_rates_against_hand_computation():
+    names = ["long/0", "spatial/0"]
+    success = np.array([[0, 1, 0, 0], [1, 0, 0, 1]], bool)
+    goals = np.zeros((2, 4, tasks.MAX_GOALS), bool)
+    goals[0, :, 0] = [1, 1, 1, 0]
+    goals[0, :, 1] = [0, 1, 0, 0]
+    goals[1, :, 0] = [1, 0, 0, 1]
+    goals[1, :, 1] = True                 # spatial/0's padding goal: ignored
+    r = ev.summarize(names, success, np.full((2, 4), 100), goals)
+    long0, sp0 = r["tasks"]["long/0"], r["tasks"]["spatial/0"]
+    assert long0["subgoals"] == 2 and long0["subgoal_rates"] == [0.75, 0.25]
+    assert long0["subgoal_rate"] == pytest.approx((0.5 + 1 + 0.5 + 0) / 4)
+    assert sp0["subgoals"] == 1 and sp0["subgoal_rates"] == [0.5] and sp0["subgoal_rate"] == 0.5
+    assert r["suites"]["long"]["subgoal_rate"] == 0.5
+    assert r["overall"]["subgoal_rate"] == pytest.approx(0.5)
+    table = ev.format_table(r)
+    assert "goals" in table and "goals 0.500" in table
+    with pytest.raises(ValueError, match=r"goals must be \(2, 4, 'G'\)"):
+        ev.summarize(names, success, np.full((2, 4), 100), goals[:, :3])
 
 
 # ----------------------------------------------------------------- the trained VLA
@@ -330,7 +352,8 @@ def test_cli_defaults_follow_train_py():
 # ----------------------------------------------------------------- the expert
 @pytest.mark.slow
 def test_expert_through_the_eval_loop_equals_expert_rollout(tmp_path):
-    names, n_ep, steps = ("goal/7", "spatial/2"), 2, 50
+    # long/5: the expert reaches its first subgoal by step ~55, its second not within 60
+    names, n_ep, steps = ("goal/7", "spatial/2", "long/5"), 2, 60
     info = {"tasks": {"goal/7": {"attempts": 40, "successes": 40}}}
     path = tmp_path / "dataset_info.json"
     path.write_text(json.dumps(info))
@@ -350,23 +373,36 @@ def test_expert_through_the_eval_loop_equals_expert_rollout(tmp_path):
             lambda rng, s: expert_lib.expert_init(key, s, env.control_hz),
             lambda p, s, rng: expert_lib.expert_act(p, s, jax.random.fold_in(key, s.t[0])))
         final, traj = expert_lib.rollout(env, task_id[None], jax.random.key(0), policy,
-                                         steps=steps, init_state=s0, record=lambda s: ())
-        return final.success[0], final.t[0], traj["action"][:, 0], traj["valid"][:, 0]
+                                         steps=steps, init_state=s0, record=lambda s: s.goals)
+        reached = jnp.any(traj["obs"][:, 0], 0) | final.goals[0]
+        return (final.success[0], final.t[0], traj["action"][:, 0], traj["valid"][:, 0],
+                reached)
 
     for t, name in enumerate(names):
         tid = tasks.task_id(name)
         q = tasks.eval_init_states(name, n_ep, 0)
         for e in range(n_ep):
             key = jax.random.fold_in(jax.random.fold_in(jax.random.key(0), tid), e)
-            ok, n, acts, valid = jax.device_get(single(q[e], jnp.int32(tid), key))
+            ok, n, acts, valid, reached = jax.device_get(single(q[e], jnp.int32(tid), key))
             assert ok == ep.success[t, e] and n == ep.steps[t, e], (name, e)
+            np.testing.assert_array_equal(ep.goals[t, e], reached, err_msg=f"{name} {e}")
             # Same keys, same outcome. The 3-env and the 1-env programs round the contact
             # solver differently, so actions agree to float precision only until contacts
-            # (measured: 1e-4 by step 30, 4e-3 by step 50), not bit for bit.
+            # (measured: 1e-4 by step 30, 4e-3 by step 50), not bit for bit; long/5's push
+            # touches the cube earlier (4e-2 at step 31).
             a, b = ep.actions[t][e], acts[valid]
+            n_close = 30 if name == "long/5" else 50
             np.testing.assert_allclose(a[:20], b[:20], atol=1e-5, rtol=0)
-            np.testing.assert_allclose(a, b, atol=2e-2, rtol=0)
+            np.testing.assert_allclose(a[:n_close], b[:n_close], atol=2e-2, rtol=0,
+                                       err_msg=f"{name} {e}")
     assert ep.success[0].all(), "the expert lifts the blue block within 50 steps"
+    # long/5 in 60 steps: the first subgoal reached (and, in the rollout, latched), not both
+    assert ep.goals[2, :, 0].all() and not ep.goals[2, :, 1].any() and not ep.success[2].any()
+    assert report["tasks"]["long/5"]["subgoal_rates"] == [1.0, 0.0]
+    assert report["tasks"]["long/5"]["subgoal_rate"] == 0.5
+    assert report["suites"]["long"]["subgoal_rate"] == 0.5
+    for t, name in enumerate(names[:2]):   # one-goal tasks: a goal reached ends the episode
+        assert report["tasks"][name]["subgoal_rate"] == report["tasks"][name]["success_rate"]
     row = report["tasks"]["goal/7"]
     assert row["generation_success_rate"] == 1.0 and report["generation_mismatch"] == []
     assert "generation_success_rate" not in report["tasks"]["spatial/2"]
