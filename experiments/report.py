@@ -26,7 +26,8 @@ Definitions:
 - Success of a variant (the table): at its last checkpoint evaluated for all its seeds;
   per suite the mean of its tasks' rates (LIBERO's convention). ± is the binomial SE over
   episodes (`evaluate.summarize`: sqrt(sum_i se_i^2) / tasks) with one seed, the SE over
-  seeds (sample std / sqrt(seeds)) with several.
+  seeds (sample std / sqrt(seeds)) with several. On suites of two-goal tasks (long) the cell
+  adds the seed mean of the subgoal rate (`evaluate.summarize`).
 - Time to the baseline's accuracy (the issue's goal: <= 1 / 2.5 of the baseline's wall
   time): target = the baseline's final action-token accuracy (the last point of its
   smoothed seed-mean curve: the seed mean at the last step all its seeds logged); a
@@ -60,6 +61,7 @@ ACCURACY = "action_accuracy"
 GOAL_RATIO = 1 / 2.5
 SMOOTH_LOGS = 10       # trailing-mean window of the accuracy curves, in logged points
 SUITE_ORDER = ("spatial", "object", "goal", "long")     # oat_jax.sim.tasks.SUITES
+MULTI_GOAL_SUITES = ("long",)   # two goals per task: the table adds the subgoal rate
 # The paper's ablation order first; anything else after, in order of appearance.
 VARIANT_ORDER = ("patches", "single", "objects_only", "attnpool", "oat", "grid5", "slots15")
 AVERAGE = "average"
@@ -212,6 +214,13 @@ def _suite_stats(rows: Sequence[dict], suite: str) -> tuple[float, float] | None
     return mean_se([g["success_rate"] for g in got], [g["se"] for g in got])
 
 
+def _subgoal_mean(rows: Sequence[dict], suite: str) -> float | None:
+    """Seed mean of the suite's subgoal rate (`evaluate.summarize`); None if a row lacks it
+    (evaluated before the rate existed)."""
+    got = [r["suites"].get(suite, {}).get("subgoal_rate") for r in rows]
+    return None if any(g is None for g in got) else float(np.mean(got))
+
+
 def success_summary(runs: Sequence[RunData], suites: Sequence[str]) -> dict:
     """One variant's table row (its last step evaluated for every seed) and curves."""
     common = None
@@ -232,6 +241,8 @@ def success_summary(runs: Sequence[RunData], suites: Sequence[str]) -> dict:
         v = _suite_stats([r.evals[final] for r in runs], s)
         if v is not None:
             table[s] = {"mean": v[0], "se": v[1]}
+            if s in MULTI_GOAL_SUITES:
+                table[s]["subgoal"] = _subgoal_mean([r.evals[final] for r in runs], s)
     return {"step": final, "seeds": len(runs), "table": table, "curves": curves}
 
 
@@ -386,8 +397,15 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
         cells = [v, _fmt(t["visual_tokens"], "d"), str(s["seeds"]), _fmt(s["step"], "d")]
         for col in list(suites) + [AVERAGE]:
             x = s["table"].get(col)
-            cells.append("-" if x is None else _pct(x["mean"], x["se"]))
+            cell = "-" if x is None else _pct(x["mean"], x["se"])
+            if x is not None and x.get("subgoal") is not None:
+                cell += f" (subgoals {100 * x['subgoal']:.1f})"
+            cells.append(cell)
         lines.append("| " + " | ".join(cells) + " |")
+    if any(x.get("subgoal") is not None for v in summary["variants"]
+           for x in summary["success"][v]["table"].values()):
+        lines += ["", "(subgoals: the mean fraction of a task's goals an episode reached at "
+                  "some step, partial credit where both must hold at once.)"]
     r = summary["time_to_baseline"]
     lines.append("")
     if "target_accuracy" in r:

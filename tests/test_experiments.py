@@ -53,8 +53,10 @@ def _metrics(points, restart_at=()):
 
 def _row(run, variant, seed, step, suites):
     """A results.jsonl row; suites: {name: (rate, se)}; 'average' is the overall entry."""
-    entry = lambda rate, se: {"success_rate": rate, "se": se, "successes": 0, "episodes": 10,
-                              "tasks": 1}
+    def entry(rate, se, subgoal=None):   # subgoal: the subgoal rate, if the row has one
+        e = {"success_rate": rate, "se": se, "successes": 0, "episodes": 10, "tasks": 1}
+        return e if subgoal is None else dict(e, subgoal_rate=subgoal)
+
     avg = suites.pop("average")
     return {"run": run, "variant": variant, "seed": seed, "step": step, "train_steps": 40,
             "eval": {"tasks": ["spatial/0", "object/0"], "episodes_per_task": 10},
@@ -149,6 +151,32 @@ def test_report_numbers_on_handmade_runs(handmade):
         assert (root / "report" / png).read_bytes()[:4] == b"\x89PNG"
     assert json.loads((root / "report" / "summary.json").read_text())["variants"] == [
         "patches", "oat"]
+
+
+def test_report_adds_subgoal_rates_on_the_long_suite(tmp_path):
+    runs = tmp_path / "runs"
+    for name in ("patches-s0", "oat-s0", "oat-s1"):
+        _write_jsonl(str(runs / name / "metrics.jsonl"), _metrics([(10, 1.0, 0.5)]))
+    rows = [_row("patches-s0", "patches", 0, 10, {"spatial": (0.2, 0.05, 0.2),
+                                                  "long": (0.0, 0.0, 0.25),
+                                                  "average": (0.1, 0.025, 0.225)}),
+            _row("oat-s0", "oat", 0, 10, {"spatial": (0.4, 0.05, 0.4), "long": (0.1, 0.03, 0.5),
+                                          "average": (0.25, 0.03, 0.45)}),
+            _row("oat-s1", "oat", 1, 10, {"spatial": (0.2, 0.05, 0.2), "long": (0.0, 0.0, 0.3),
+                                          "average": (0.1, 0.025, 0.25)})]
+    _write_jsonl(str(tmp_path / "results.jsonl"), rows)
+    s = report.write_report(str(tmp_path), str(tmp_path / "report"), smooth_logs=1)
+    assert s["success"]["oat"]["table"]["long"]["subgoal"] == pytest.approx(0.4)
+    assert s["success"]["patches"]["table"]["long"]["subgoal"] == pytest.approx(0.25)
+    assert "subgoal" not in s["success"]["oat"]["table"]["spatial"]   # one goal: = success
+    md = (tmp_path / "report" / "results.md").read_text()
+    assert "| patches | - | 1 | 10 | 20.0 ± 5.0 | 0.0 ± 0.0 (subgoals 25.0) |" in md
+    assert f"| 5.0 ± 5.0 (subgoals {40.0:.1f}) |" in md       # (0.1 + 0) / 2, SE over seeds
+    del rows[0]["suites"]["long"]["subgoal_rate"]             # a row from before the rate
+    _write_jsonl(str(tmp_path / "results.jsonl"), rows)
+    s = report.write_report(str(tmp_path), str(tmp_path / "report"), smooth_logs=1)
+    assert s["success"]["patches"]["table"]["long"]["subgoal"] is None
+    assert "| 0.0 ± 0.0 | " in (tmp_path / "report" / "results.md").read_text()
 
 
 def test_report_smooths_accuracy_with_a_trailing_mean(handmade):
