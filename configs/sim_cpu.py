@@ -17,20 +17,14 @@ Expect (measured, 3 seeds, docs/results.md "CPU scale"): oat 111.6 vs patches 26
 0.607 vs 0.581, oat reaching patches' final accuracy in 84 s of patches' 731 s (ratio 0.115
 on curves smoothed over 10 logs; 0.089 raw); closed-loop success 0/150 for both at this
 size. ~24-35 min per seed on 2 cores with the evals.
-With `--variants=oat --steps=8000 --eval_every=1000` (new --out): 7.0 ± 1.0 % spatial success
-at step 8000 (4 seeds, 14/200; from step 5000 on in every seed), `single` the same way 0/800;
-patches with `--steps=2000` (oat's ~1,500-1,700 s): 0/50. With
-`--variants=single,objects_only,attnpool,grid5,slots15`: accuracy 0.570 for single (as
-patches), 0.600-0.606 for the rest; 0/50 success each at 1200 steps. At 8000 steps, episodes
-from step 5000 on: single 0/400, objects_only 27/800, attnpool 34/800 (oat 40/800), patches
-16/600 (3 seeds, ~75-95 min of training each). On the object suite (`data/sim_cpu20_object`,
-`--suites=object`, seeds 0-2): oat 53/600 against patches 8/600, time-to-target ratio 0.156.
-On goal (`data/sim_cpu20_goal`, `--suites=goal`, seeds 0-2): oat 54/600 against 33/600,
-ratio 0.142. On long (`data/sim_cpu20_long`, `--suites=long`, seed 0): ratio 0.096,
-oat 0/400 episodes in closed loop (all 8 checkpoints).
-On the annotations of `objects_sim.py:cpu64` / `gripper_sim.py:cpu64` (`--set
-data.masks=dataset --set data.keypoints=dataset`, helpers in the eval loop:
-docs/results.md) oat at 8000 steps: 6/50, 11/200 from step 5000 on.
+Other runs, each with a new --out: `--steps=8000 --eval_every=1000` (the claims at equal
+steps), `--variants=single,objects_only,attnpool,grid5,slots15` (the ablations), the other
+suites with `--suites=S --set "data.paths=('data/sim_cpu20_S',)" --set
+data.generate.enabled=False` after `python -m oat_jax.sim.generate --suites=S
+--demos_per_task=20 --resolution=64 --seed=1 --out=data/sim_cpu20_S` (S = object, goal,
+long), our helpers' annotations with `--set data.masks=dataset --set data.keypoints=dataset`.
+What each gives (seeds, success from step 5000 on, time ratios): the README's table and
+docs/results.md, one section per run.
 """
 
 from configs import common
