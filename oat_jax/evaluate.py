@@ -399,12 +399,13 @@ class Rollout:
     limit)` with params = {'agent': agent.params, 'obs': annotator params or None} returns
     numpy arrays:
       success (B,) bool; steps (B,) int32 control steps taken; iterations () int32;
-      goals (B, G) bool, which of the task's goals held at some control step of the
+      reached (B, G) bool, which of the task's goals held at some control step of the
       episode (`State.goals` OR-ed over time; padding goals True);
       actions (T, B, 7) float32 and live (T, B) bool (env not done before step t);
       for the first `video_slots` envs: frames (T+1, V, S, S, 3) uint8, the observation at
-      env time t (row `steps` is the final state; later rows repeat it), masks (T+1, V, N, K)
-      float16 and keypoints (T+1, V, 3) [x, y, valid] float32 when the observation has them.
+      env time t (row `steps` is the final state; later rows repeat it), goals (T+1, V, G)
+      bool (those holding at t), masks (T+1, V, N, K) float16 and keypoints (T+1, V, 3)
+      [x, y, valid] float32 when the observation has them.
     T = max_steps (static buffers); `limit` <= T bounds this chunk's loop. One compile per
     Rollout; batch arrays are sharded over `mesh`'s 'envs' axis, params replicated.
     """
@@ -434,7 +435,7 @@ class Rollout:
         v = self.video_slots
         if obs is None:  # an agent without observations: render only the video envs
             obs = self.observe(params["obs"], jax.tree.map(lambda x: x[:v], state))
-        rec = {"frames": obs.images[:v]}
+        rec = {"frames": obs.images[:v], "goals": state.goals[:v]}
         if obs.object_masks is not None:
             rec["masks"] = obs.object_masks[:v].astype(jnp.float16)
         if obs.gripper_kp is not None:
@@ -453,7 +454,7 @@ class Rollout:
             buf.update({k: jnp.zeros((t_max + 1,) + x.shape, x.dtype) for k, x in shapes.items()})
 
         def body(c):
-            i, s, carry, buf = c
+            i, s, carry, reached, buf = c
             obs = self.observe(params["obs"], s) if agent.needs_obs else None
             carry, action = agent.act(params["agent"], carry, s, obs, ids, attn_mask)
             action = action.astype(jnp.float32)
@@ -464,18 +465,18 @@ class Rollout:
                     buf[k] = buf[k].at[i].set(x)
             s = env.step(s, action)
             # a long task's first subgoal may be undone later: keep that it was reached
-            return i + 1, s, carry, dict(buf, goals=buf["goals"] | s.goals)
+            return i + 1, s, carry, reached | s.goals, buf
 
         def cond(c):
             return (c[0] < limit) & ~jnp.all(c[1].done)
 
         carry0 = agent.init(params["agent"], keys, s0)
-        buf["goals"] = s0.goals
-        i, s, _, buf = jax.lax.while_loop(cond, body, (jnp.int32(0), s0, carry0, buf))
+        i, s, _, reached, buf = jax.lax.while_loop(
+            cond, body, (jnp.int32(0), s0, carry0, s0.goals, buf))
         if v:  # the final state, after each env's last action
             for k, x in self._video(params, s, None).items():
                 buf[k] = buf[k].at[i].set(x)
-        return {"success": s.success, "steps": s.t, "iterations": i, **buf}
+        return {"success": s.success, "steps": s.t, "iterations": i, "reached": reached, **buf}
 
     # ----------------------------------------------------------------- host
     def _put(self, params, qpos, task_ids, ids, attn_mask, keys, limit):
@@ -588,7 +589,7 @@ def plan_chunks(n_tasks: int, episodes: int, videos_per_task: int, batch: int
 class Episodes:
     """Raw results. success, steps: (n_tasks, n_episodes); goals: (n_tasks, n_episodes, G)
     bool, the goals reached at some step (`Rollout`); actions[t][e]: (steps, 7) float32;
-    videos: {(task index, episode): {frames, masks?, keypoints?}} numpy, (steps + 1, ...);
+    videos: {(task index, episode): {frames, goals, masks?, keypoints?}} numpy, (steps + 1, ...);
     timing: compile_s, run_s, env_steps (control steps of real episodes), env_steps_per_s,
     slot_steps_per_s (every slot of every loop iteration, padding and finished envs too),
     chunks, batch_size, video_slots, devices, device_kind."""
@@ -682,12 +683,13 @@ def run_episodes(agent: Agent, spec: ObsSpec, settings: EvalSettings, *, annotat
             n = int(out["steps"][slot])
             success[job.task, job.episode] = out["success"][slot]
             steps[job.task, job.episode] = n
-            goals[job.task, job.episode] = out["goals"][slot]
+            goals[job.task, job.episode] = out["reached"][slot]
             actions[job.task][job.episode] = out["actions"][:n, slot]
             env_steps += n
             if slot < v and job.episode < settings.videos_per_task:
                 videos[(job.task, job.episode)] = {
-                    k: out[k][:n + 1, slot] for k in ("frames", "masks", "keypoints") if k in out}
+                    k: out[k][:n + 1, slot] for k in ("frames", "goals", "masks", "keypoints")
+                    if k in out}
         if bar is not None:
             bar.update(1)
             bar.set_postfix(successes=int(success.sum()))
@@ -810,14 +812,19 @@ def write_json(path: str, obj: Any) -> None:
 
 
 # ============================================================================ videos
-def video_frames(rec: dict[str, np.ndarray], spec: ObsSpec, caption: str = "") -> np.ndarray:
+def video_frames(rec: dict[str, np.ndarray], spec: ObsSpec, caption: str = "",
+                 n_goals: int = 0) -> np.ndarray:
     """One episode's mp4 frames: the policy's image | the same with the object masks and the
     agent grid drawn (`viz`), both upscaled (nearest, factor k) to >= VIDEO_MIN_SIDE px.
 
-    rec: frames (T, S, S, 3) uint8, optional masks (T, N, K), keypoints (T, 3).
-    Returns (T, S*k, 2*S*k, 3) uint8."""
+    rec: frames (T, S, S, 3) uint8, optional goals (T, G) bool, masks (T, N, K), keypoints
+    (T, 3). With a caption, each frame's reads "<caption> t=<t>", plus "goals <k>/<n_goals>"
+    (goals reached by t) for a task of n_goals > 1 goals. Returns (T, S*k, 2*S*k, 3) uint8."""
     import cv2
     frames = rec["frames"]
+    reached = None
+    if n_goals > 1 and "goals" in rec:
+        reached = np.logical_or.accumulate(rec["goals"][:, :n_goals], axis=0).sum(1)
     k = max(1, math.ceil(VIDEO_MIN_SIDE / frames.shape[1]))
     colors = None
     if "masks" in rec:
@@ -837,7 +844,10 @@ def video_frames(rec: dict[str, np.ndarray], spec: ObsSpec, caption: str = "") -
                                        spec.grid_size, thickness=max(1, k // 2))
         frame = np.concatenate([big, over], axis=1)
         if caption:
-            cv2.putText(frame, f"{caption} t={t}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+            text = f"{caption} t={t}"
+            if reached is not None:
+                text += f" goals {reached[t]}/{n_goals}"
+            cv2.putText(frame, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                         (255, 255, 255), 1, cv2.LINE_AA)
         out.append(frame)
     return np.stack(out)
@@ -856,7 +866,8 @@ def write_videos(out_dir: str, episodes: Episodes, settings: EvalSettings, spec:
         stem = generate.task_stem(tasks.get(name))
         rel = os.path.join(VIDEO_DIR, f"{stem}_ep{j:02d}_{result}.mp4")
         generate.write_mp4(os.path.join(out_dir, rel),
-                           video_frames(rec, spec, f"{name} ep{j} {result}"),
+                           video_frames(rec, spec, f"{name} ep{j} {result}",
+                                        n_goals=len(tasks.get(name).goals)),
                            fps=settings.control_hz)
         written.setdefault(name, []).append(rel)
     return written

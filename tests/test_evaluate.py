@@ -401,6 +401,10 @@ def test_expert_through_the_eval_loop_equals_expert_rollout(tmp_path):
     assert report["tasks"]["long/5"]["subgoal_rates"] == [1.0, 0.0]
     assert report["tasks"]["long/5"]["subgoal_rate"] == 0.5
     assert report["suites"]["long"]["subgoal_rate"] == 0.5
+    rec = ep.videos[(2, 0)]   # its video records the goals holding at each step, final row too
+    assert rec["goals"].shape == (ep.steps[2, 0] + 1, tasks.MAX_GOALS)
+    np.testing.assert_array_equal(rec["goals"].any(0), ep.goals[2, 0])
+    assert not rec["goals"][0, 0] and rec["goals"][-1, 0]
     for t, name in enumerate(names[:2]):   # one-goal tasks: a goal reached ends the episode
         assert report["tasks"][name]["subgoal_rate"] == report["tasks"][name]["success_rate"]
     row = report["tasks"]["goal/7"]
