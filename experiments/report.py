@@ -392,6 +392,7 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
     head = ["Method", "visual tokens", "seeds", "step"] + [s.capitalize() for s in suites] + \
         ["Average"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    has_subgoals = False
     for v in summary["variants"]:
         s, t = summary["success"][v], summary["training"][v]
         cells = [v, _fmt(t["visual_tokens"], "d"), str(s["seeds"]), _fmt(s["step"], "d")]
@@ -400,10 +401,10 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
             cell = "-" if x is None else _pct(x["mean"], x["se"])
             if x is not None and x.get("subgoal") is not None:
                 cell += f" (subgoals {100 * x['subgoal']:.1f})"
+                has_subgoals = True
             cells.append(cell)
         lines.append("| " + " | ".join(cells) + " |")
-    if any(x.get("subgoal") is not None for v in summary["variants"]
-           for x in summary["success"][v]["table"].values()):
+    if has_subgoals:
         lines += ["", "(subgoals: the mean fraction of a task's goals an episode reached at "
                   "some step, partial credit where both must hold at once.)"]
     r = summary["time_to_baseline"]

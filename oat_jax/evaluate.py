@@ -863,11 +863,11 @@ def write_videos(out_dir: str, episodes: Episodes, settings: EvalSettings, spec:
         name = settings.tasks[t]
         result = "success" if episodes.success[t, e] else "failure"
         j = settings.first_episode + e
-        stem = generate.task_stem(tasks.get(name))
-        rel = os.path.join(VIDEO_DIR, f"{stem}_ep{j:02d}_{result}.mp4")
+        task = tasks.get(name)
+        rel = os.path.join(VIDEO_DIR, f"{generate.task_stem(task)}_ep{j:02d}_{result}.mp4")
         generate.write_mp4(os.path.join(out_dir, rel),
                            video_frames(rec, spec, f"{name} ep{j} {result}",
-                                        n_goals=len(tasks.get(name).goals)),
+                                        n_goals=len(task.goals)),
                            fps=settings.control_hz)
         written.setdefault(name, []).append(rel)
     return written
