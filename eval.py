@@ -144,8 +144,9 @@ def main(argv=None):
             raise SystemExit("pass both --annotator_objects and --annotator_gripper")
         spec = ev.obs_spec_from_config(config, meta, annotator=with_annotator)
         if with_annotator:
-            annotator = ev.load_annotator(args.annotator_objects, args.annotator_gripper,
-                                          mask_grid=spec.grid)
+            from oat_jax import annotate
+            annotator = annotate.load_annotator(args.annotator_objects, args.annotator_gripper,
+                                                mask_grid=spec.grid)
         agent = ev.vla_agent(policy)
         info.update(step=meta.get("step"), config=ckpt_lib.config_to_dict(config))
     else:

@@ -717,6 +717,7 @@ def eval_worker(job: dict) -> int:
     action tokenizer and norm statistics) and takes the weights as an argument, so it is
     reused only while those (and the observation spec) are the same; within one train.py
     run they are (the workdir's tokenizer and norm_stats.json)."""
+    from oat_jax import annotate
     from oat_jax import evaluate as ev
     from oat_jax.sim import tasks
 
@@ -737,7 +738,7 @@ def eval_worker(job: dict) -> int:
         policy, config, meta = ev.load_vla(job["workdir"], step=step, instructions=instructions)
         spec = ev.obs_spec_from_config(config, meta, annotator=bool(ann))
         if ann and annotator is None:
-            annotator = ev.load_annotator(ann["objects"], ann["gripper"], mask_grid=spec.grid)
+            annotator = annotate.load_annotator(ann["objects"], ann["gripper"], mask_grid=spec.grid)
         sig = json.dumps([meta.get("norm_stats"), meta.get("tokenizer"),
                           meta.get("config", {}).get("model"), policy.prompt_len,
                           dataclasses.asdict(spec)], sort_keys=True, default=str)

@@ -33,6 +33,7 @@ import numpy as np
 from flax import nnx
 from tqdm import tqdm
 
+from oat_jax import checkpoint as ckpt_lib
 from oat_jax import resample
 from oat_jax.data import hdf5
 from oat_jax.models.gripper import GripperDetector
@@ -203,7 +204,7 @@ def make_annotator(encoder_apply: EncoderApply, object_model: ObjectModel,
 
 
 def make_helper_fn(helper: nnx.Module) -> Callable[[Array], Array]:
-    """One helper model alone (`evaluate.load_helper`'s encoder + head) as a jitted
+    """One helper model alone (`load_helper`'s encoder + head) as a jitted
     `images (B, H, W, 3) uint8 -> output`: an object model's masks (B, N, K) float32
     summing to 1 over N, or a gripper detector's keypoints (B, 3) float32 [x, y, valid].
     Scores one helper without the other (`annotator_eval`)."""
@@ -219,6 +220,43 @@ def make_helper_fn(helper: nnx.Module) -> Callable[[Array], Array]:
 
     jitted = jax.jit(apply)
     return lambda images: annotate_frames(jitted, state, images)
+
+
+def load_helper(path: str, stage: str) -> tuple[nnx.Module, dict]:
+    """The trained encoder + head (`loop.EncoderHead`) of a `train.py` checkpoint of stage
+    'objects' or 'gripper', and that checkpoint's config dict. Refuses another stage's
+    checkpoint and variables that do not fit its config."""
+    from oat_jax.train import loop   # the training stack, only when a checkpoint is loaded
+
+    variables, config, _ = ckpt_lib.load_for_inference(path)
+    if config.get("stage") != stage:
+        raise ckpt_lib.CheckpointError(f"{path} is a {config.get('stage')!r} checkpoint; "
+                                       f"expected a {stage!r} one")
+    graphdef, state = nnx.split(loop.annotator_model(config))
+    try:
+        nnx.replace_by_pure_dict(state, variables)
+    except (KeyError, ValueError) as e:
+        raise ckpt_lib.CheckpointError(f"{path}: variables do not fit its config ({e})") from e
+    return nnx.merge(graphdef, state), config
+
+
+def load_annotator(objects_path: str, gripper_path: str, *,
+                   mask_grid: tuple[int, int] | None = None) -> Annotator:
+    """An `Annotator` from an object-model and a gripper-detector checkpoint of `train.py`
+    (stages 'objects' and 'gripper'). Each helper sees frames at its own training
+    `model.image_size` (the annotator area-resizes larger frames); mask_grid: the grid of the
+    returned masks (the VLA's; None: the object model's own)."""
+    objects, obj_config = load_helper(objects_path, "objects")
+    gripper, grip_config = load_helper(gripper_path, "gripper")
+    enc_apply, enc_params = module_apply(objects.encoder)
+    kw = {}
+    if gripper.encoder is not None:
+        g_apply, g_params = module_apply(gripper.encoder)
+        kw = dict(gripper_encoder_apply=g_apply, gripper_encoder_params=g_params)
+    return make_annotator(
+        enc_apply, objects.head, gripper.head, encoder_params=enc_params,
+        object_input=int(obj_config["model"]["image_size"]),
+        gripper_input=int(grip_config["model"]["image_size"]), mask_grid=mask_grid, **kw)
 
 
 def _annotate_file(task: hdf5.TaskFile, annotator: Annotator, batch_size: int,
@@ -316,7 +354,6 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, int]:
-    from oat_jax.evaluate import load_annotator
     args = parse_args(argv)
     if args.grid < 0:
         raise SystemExit(f"--grid must be >= 0, got {args.grid}")

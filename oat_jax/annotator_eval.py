@@ -68,7 +68,7 @@ from oat_jax import fileio
 from oat_jax import segmentation_metrics as sm
 from oat_jax import visual_tokens
 from oat_jax import viz
-from oat_jax.annotate import Annotator
+from oat_jax.annotate import Annotator, load_annotator, load_helper, make_helper_fn
 from oat_jax.data import hdf5
 from oat_jax.data import transforms as T
 
@@ -416,7 +416,7 @@ def evaluate_annotator(annotator: AnyAnnotator, dataset_dir: str, *,
     """FG-ARI / mBO of the masks and the gripper metrics on held-out frames.
 
     Args:
-      annotator: an `annotate.Annotator` (e.g. `evaluate.load_annotator(...)`) or an
+      annotator: an `annotate.Annotator` (e.g. `annotate.load_annotator(...)`) or an
         `OracleAnnotator`.
       dataset_dir: LIBERO-schema HDF5 files with `obs/agentview_seg` and `obs/gripper_px`.
       episodes_per_task, frames_per_episode: which frames (module docstring).
@@ -579,8 +579,6 @@ def _checkpoint_model(path: str) -> dict:
 def _half_annotator(objects: str, gripper: str, n_slots: int) -> HalfAnnotator:
     """The one checkpoint given, the oracle standing in for the missing helper (its grid
     and, for an object model, its slot count taken from the checkpoint)."""
-    from oat_jax.annotate import make_helper_fn
-    from oat_jax.evaluate import load_helper
     helper, config = load_helper(objects or gripper, "objects" if objects else "gripper")
     oracle = OracleAnnotator(
         n_slots=helper.head.config.n_slots if objects else (n_slots or 7),
@@ -602,7 +600,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             n_slots=args.n_slots or model.get("n_slots") or 7,
             patch_size=args.patch_size or model.get("patch_size") or image_size // 8)
     elif args.objects and args.gripper:
-        from oat_jax.evaluate import load_annotator
         annotator = load_annotator(args.objects, args.gripper)
         image_size = args.image_size or annotator.image_size   # the larger helper input
     elif ckpt:

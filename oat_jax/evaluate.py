@@ -941,49 +941,9 @@ def load_vla(checkpoint: str, *, step: int | None = None, expect_model=None,
     return policy, config, meta
 
 
-def load_helper(path: str, stage: str):
-    """The trained encoder + head (`loop.EncoderHead`) of a `train.py` checkpoint of stage
-    'objects' or 'gripper', and that checkpoint's config dict. Refuses another stage's
-    checkpoint and variables that do not fit its config."""
-    from flax import nnx
-    from oat_jax.train import loop
-
-    variables, config, _ = ckpt_lib.load_for_inference(path)
-    if config.get("stage") != stage:
-        raise ckpt_lib.CheckpointError(f"{path} is a {config.get('stage')!r} checkpoint; "
-                                       f"expected a {stage!r} one")
-    graphdef, state = nnx.split(loop.annotator_model(config))
-    try:
-        nnx.replace_by_pure_dict(state, variables)
-    except (KeyError, ValueError) as e:
-        raise ckpt_lib.CheckpointError(f"{path}: variables do not fit its config ({e})") from e
-    return nnx.merge(graphdef, state), config
-
-
-def load_annotator(objects_path: str, gripper_path: str, *,
-                   mask_grid: tuple[int, int] | None = None):
-    """An `annotate.Annotator` from an object-model and a gripper-detector checkpoint of
-    `train.py` (stages 'objects' and 'gripper'). Each helper sees frames at its own training
-    `model.image_size` (the annotator area-resizes larger frames); mask_grid: the grid of the
-    returned masks (the VLA's; None: the object model's own)."""
-    from oat_jax import annotate as annotate_lib
-
-    objects, obj_config = load_helper(objects_path, "objects")
-    gripper, grip_config = load_helper(gripper_path, "gripper")
-    enc_apply, enc_params = annotate_lib.module_apply(objects.encoder)
-    kw = {}
-    if gripper.encoder is not None:
-        g_apply, g_params = annotate_lib.module_apply(gripper.encoder)
-        kw = dict(gripper_encoder_apply=g_apply, gripper_encoder_params=g_params)
-    return annotate_lib.make_annotator(
-        enc_apply, objects.head, gripper.head, encoder_params=enc_params,
-        object_input=int(obj_config["model"]["image_size"]),
-        gripper_input=int(grip_config["model"]["image_size"]), mask_grid=mask_grid, **kw)
-
-
 __all__ = ["ObsSpec", "obs_spec_from_config", "Obs", "make_observe", "Agent", "vla_agent",
            "expert_agent", "episode_keys", "Rollout", "EvalSettings", "plan_chunks", "Episodes",
            "build_rollout", "run_episodes", "binomial_se", "summarize", "compare_to_generation",
            "format_table", "write_json", "video_frames", "write_videos", "EvalResult",
-           "evaluate", "load_vla", "load_helper", "load_annotator",
-           "crop_resize", "crop_image", "crop_labels", "crop_masks", "crop_keypoint_affine"]
+           "evaluate", "load_vla", "crop_resize", "crop_image", "crop_labels", "crop_masks",
+           "crop_keypoint_affine"]

@@ -7,9 +7,13 @@ import pytest
 from flax import nnx
 
 from oat_jax import annotate
+from oat_jax import checkpoint as ckpt_lib
 from oat_jax.data import hdf5
 from oat_jax.models import gripper as G
 from oat_jax.models import slots as S
+from oat_jax.train import loop
+
+import train_testlib as tl
 
 P, HP, D = 4, 4, 8  # 16 x 16 images
 
@@ -157,3 +161,32 @@ def test_helpers_at_their_own_resolutions(models):
                                 gripper_input=40)
     with pytest.raises(ValueError, match="only shrinks"):
         ann(jnp.asarray(frames[:, :8, :8]))
+
+
+def test_load_annotator_restores_the_helper_models(tmp_path):
+    """Checkpoints of both helper stages come back as one annotator equal to the models."""
+    c = tl.load_config("tiny")
+    c.objects.preset = c.gripper.preset = "tiny-test"
+    rng = np.random.default_rng(1)
+    paths, models = {}, {}
+    for stage, make in (("objects", loop._objects_stage), ("gripper", loop._gripper_stage)):
+        c.stage = stage
+        model_fn = make(c).model_fn
+        graphdef, state = nnx.split(nnx.eval_shape(lambda: model_fn(nnx.Rngs(0))))
+        values = jax.tree.map(lambda x: (0.2 * rng.normal(size=x.shape)).astype(x.dtype),
+                              nnx.to_pure_dict(state))   # "trained" weights, not an init
+        nnx.replace_by_pure_dict(state, values)
+        models[stage] = nnx.merge(graphdef, state)
+        paths[stage] = ckpt_lib.save_params(str(tmp_path / stage), values, c)
+    with pytest.raises(ckpt_lib.CheckpointError, match="expected a 'objects' one"):
+        annotate.load_annotator(paths["gripper"], paths["objects"])
+    ann = annotate.load_annotator(paths["objects"], paths["gripper"])
+    images = rng.integers(0, 256, (2, 64, 64, 3)).astype(np.uint8)   # the tiny frames
+    masks, kp = ann(jnp.asarray(images))
+    obj, grip = models["objects"], models["gripper"]
+    want = jax.jit(lambda x: annotate.annotate_features(   # the models themselves
+        obj.head, grip.head, obj.encoder(x), None if grip.encoder is None else grip.encoder(x),
+        x))(images)
+    np.testing.assert_allclose(np.asarray(masks), np.asarray(want["masks"]), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(kp[:, :2]), np.asarray(want["keypoint"]), atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(kp[:, 2]) > 0.5, np.asarray(want["valid"]))

@@ -26,7 +26,7 @@ from oat_jax import annotator_eval as ae
 from oat_jax import checkpoint as ckpt_lib
 from oat_jax import visual_tokens
 from oat_jax.data import hdf5
-from oat_jax.evaluate import load_annotator
+from oat_jax.annotate import load_annotator
 from oat_jax.train import loop
 
 import train_testlib as tl

@@ -413,36 +413,6 @@ def test_expert_through_the_eval_loop_equals_expert_rollout(tmp_path):
     assert os.path.exists(tmp_path / "out" / row["videos"][0])
 
 
-def test_load_annotator_restores_the_helper_models(tmp_path):
-    from flax import nnx
-    from oat_jax import annotate as annotate_lib
-    c = tl.load_config("tiny")
-    c.objects.preset = c.gripper.preset = "tiny-test"
-    rng = np.random.default_rng(1)
-    paths, models = {}, {}
-    for stage, make in (("objects", loop._objects_stage), ("gripper", loop._gripper_stage)):
-        c.stage = stage
-        model_fn = make(c).model_fn
-        graphdef, state = nnx.split(nnx.eval_shape(lambda: model_fn(nnx.Rngs(0))))
-        values = jax.tree.map(lambda x: (0.2 * rng.normal(size=x.shape)).astype(x.dtype),
-                              nnx.to_pure_dict(state))   # "trained" weights, not an init
-        nnx.replace_by_pure_dict(state, values)
-        models[stage] = nnx.merge(graphdef, state)
-        paths[stage] = ckpt_lib.save_params(str(tmp_path / stage), values, c)
-    with pytest.raises(ckpt_lib.CheckpointError, match="expected a 'objects' one"):
-        ev.load_annotator(paths["gripper"], paths["objects"])
-    ann = ev.load_annotator(paths["objects"], paths["gripper"])
-    images = rng.integers(0, 256, (2, SIZE, SIZE, 3)).astype(np.uint8)
-    masks, kp = ann(jnp.asarray(images))
-    obj, grip = models["objects"], models["gripper"]
-    want = jax.jit(lambda x: annotate_lib.annotate_features(   # the models themselves
-        obj.head, grip.head, obj.encoder(x), None if grip.encoder is None else grip.encoder(x),
-        x))(images)
-    np.testing.assert_allclose(np.asarray(masks), np.asarray(want["masks"]), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(kp[:, :2]), np.asarray(want["keypoint"]), atol=1e-4)
-    np.testing.assert_array_equal(np.asarray(kp[:, 2]) > 0.5, np.asarray(want["valid"]))
-
-
 def test_observe_feeds_the_annotator_the_rendered_frame():
     """A 40-px render shrunk to the 16-px model input (a non-integer ratio, cv2's pixels).
     'annotator' sources: the helpers see the rendered frame (the dataset's resolution, as
