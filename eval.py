@@ -106,6 +106,7 @@ def main(argv=None):
     import jax
     from oat_jax import checkpoint as ckpt_lib
     from oat_jax import evaluate as ev
+    from oat_jax import observation
 
     step = None if args.step < 0 else args.step
     have_ckpt = True
@@ -142,7 +143,7 @@ def main(argv=None):
         with_annotator = bool(args.annotator_objects or args.annotator_gripper)
         if with_annotator and not (args.annotator_objects and args.annotator_gripper):
             raise SystemExit("pass both --annotator_objects and --annotator_gripper")
-        spec = ev.obs_spec_from_config(config, meta, annotator=with_annotator)
+        spec = observation.obs_spec_from_config(config, meta, annotator=with_annotator)
         if with_annotator:
             from oat_jax import annotate
             annotator = annotate.load_annotator(args.annotator_objects, args.annotator_gripper,
@@ -152,11 +153,13 @@ def main(argv=None):
     else:
         agent = ev.expert_agent(settings.control_hz)
         if config is not None:  # the checkpoint's images, with oracle labels for the videos
-            spec = dataclasses.replace(ev.obs_spec_from_config(config, meta, annotator=True),
-                                       masks="oracle", keypoints="oracle")
+            spec = dataclasses.replace(
+                observation.obs_spec_from_config(config, meta, annotator=True),
+                masks="oracle", keypoints="oracle")
         else:
-            spec = ev.ObsSpec(render_size=args.resolution, image_size=args.resolution,
-                              patch_size=max(1, args.resolution // 8))
+            spec = observation.ObsSpec(render_size=args.resolution,
+                                       image_size=args.resolution,
+                                       patch_size=max(1, args.resolution // 8))
         path = args.dataset_info
         if not path and config is not None:
             from oat_jax.data import hdf5

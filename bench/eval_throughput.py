@@ -29,13 +29,14 @@ from flax import nnx  # noqa: E402
 from latency import random_state  # noqa: E402  (bench/latency.py)
 from oat_jax import actions as A  # noqa: E402
 from oat_jax import evaluate as ev  # noqa: E402
+from oat_jax import observation  # noqa: E402
 from oat_jax import text  # noqa: E402
 from oat_jax.models import vla as vla_lib  # noqa: E402
 from oat_jax.policy import Policy  # noqa: E402
 from oat_jax.sim import tasks  # noqa: E402
 
 
-def build_agent(config) -> tuple[ev.Agent, ev.ObsSpec]:
+def build_agent(config) -> tuple[ev.Agent, observation.ObsSpec]:
     """A random-weight VLA agent for `config` (a train.py config) and its ObsSpec."""
     instructions = sorted({t.instruction for t in tasks.all_tasks()})
     tok = text.Tokenizer.train_local(instructions)
@@ -45,7 +46,7 @@ def build_agent(config) -> tuple[ev.Agent, ev.ObsSpec]:
     stats = A.compute_norm_stats(np.random.default_rng(0).uniform(-1, 1, (1000, 7)))
     prompt_len = text.round_up(tok.max_prompt_len(instructions), text.PROMPT_MULTIPLE)
     policy = Policy(nnx.merge(graphdef, random_state(cfg)), tok, stats, prompt_len=prompt_len)
-    return ev.vla_agent(policy), ev.obs_spec_from_config(config)
+    return ev.vla_agent(policy), observation.obs_spec_from_config(config)
 
 
 def bench(variant: str, batches: list[int], max_steps: int) -> list[dict]:

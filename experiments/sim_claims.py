@@ -719,6 +719,7 @@ def eval_worker(job: dict) -> int:
     run they are (the workdir's tokenizer and norm_stats.json)."""
     from oat_jax import annotate
     from oat_jax import evaluate as ev
+    from oat_jax import observation
     from oat_jax.sim import tasks
 
     e, deadline = job["eval"], job.get("deadline")
@@ -736,7 +737,7 @@ def eval_worker(job: dict) -> int:
             return EXIT_BUDGET
         t0 = time.time()
         policy, config, meta = ev.load_vla(job["workdir"], step=step, instructions=instructions)
-        spec = ev.obs_spec_from_config(config, meta, annotator=bool(ann))
+        spec = observation.obs_spec_from_config(config, meta, annotator=bool(ann))
         if ann and annotator is None:
             annotator = annotate.load_annotator(ann["objects"], ann["gripper"], mask_grid=spec.grid)
         sig = json.dumps([meta.get("norm_stats"), meta.get("tokenizer"),
