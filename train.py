@@ -81,7 +81,10 @@ def main(argv) -> None:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     _init_distributed()
+    from oat_jax import checkpoint
     from oat_jax.train import loop
+
+    checkpoint.quiet_orbax_logs()   # app.run logs at INFO; ours stay, Orbax's set-up goes
 
     config = _CONFIG.value
     name = os.path.splitext(os.path.basename(config_flags.get_config_filename(

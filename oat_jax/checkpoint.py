@@ -16,7 +16,9 @@ config and the norm stats. Nothing here ever deletes a checkpoint it failed to r
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
+import logging
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -42,6 +44,36 @@ RESUME_FREE_KEYS = frozenset({
 
 class CheckpointError(RuntimeError):
     """A checkpoint that cannot be read, or that does not match what is being restored."""
+
+
+def _from_orbax(record: logging.LogRecord) -> bool:
+    return f"{os.sep}orbax{os.sep}" in record.pathname
+
+
+class _DropOrbaxInfo(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno >= logging.WARNING or not _from_orbax(record)
+
+
+def quiet_orbax_logs() -> None:
+    """Keeps Orbax's INFO records (a dozen per checkpoint opened or saved) out of absl's
+    logger, which entry points run at INFO (`absl.app`); its warnings still show.
+    Idempotent; for entry points, not called by the library itself."""
+    logger = logging.getLogger("absl")
+    if not any(isinstance(f, _DropOrbaxInfo) for f in logger.filters):
+        logger.addFilter(_DropOrbaxInfo())
+
+
+@contextlib.contextmanager
+def _absl_at_least(level: int):
+    """absl's logger raised to `level` for the block (Orbax logs through it)."""
+    logger = logging.getLogger("absl")
+    old = logger.level
+    logger.setLevel(max(level, old))
+    try:
+        yield
+    finally:
+        logger.setLevel(old)
 
 
 def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -285,8 +317,14 @@ def resolve(path: str, step: int | None = None) -> tuple[str, int]:
 
 
 def _reader(ckdir: str) -> ocp.CheckpointManager:
-    return ocp.CheckpointManager(ckdir, options=ocp.CheckpointManagerOptions(
-        create=False, read_only=True), item_handlers=_item_handlers(with_data=False))
+    """A read-only manager. Every item has its handler (Orbax warns of an item it cannot
+    read, even one not asked for); save_interval_steps=0 is what read_only implies (Orbax
+    warns when it has to set it), and its notice that the directory is read only is dropped:
+    eval opens checkpoints read-only on purpose, several times a run."""
+    with _absl_at_least(logging.ERROR):
+        return ocp.CheckpointManager(ckdir, options=ocp.CheckpointManagerOptions(
+            create=False, read_only=True, save_interval_steps=0),
+            item_handlers=_item_handlers(with_data=True))
 
 
 def load_meta(path: str, step: int | None = None) -> dict:

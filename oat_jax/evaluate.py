@@ -9,13 +9,13 @@
 Episodes: episode j of a task starts from `tasks.eval_init_states(task, n, init_seed)[j]`
 (fixed, like LIBERO's init files). All episodes of a run are laid out in chunks of
 `batch_size` envs (tasks mixed; the last chunk padded with copies whose results are
-dropped). Each chunk runs in ONE jitted call, sharded over the local devices on the env axis:
-a `lax.while_loop` over control steps whose body renders the agent view, builds the policy's
-observation exactly as training's data pipeline did (`observation.make_observe`), computes
-the actions and steps the physics, until every env is done (success or its task's horizon;
-`env.step` freezes finished envs) or `max_steps`. The first `video_slots` envs of every chunk also
-record their frames, masks and keypoints for the mp4s; nothing else leaves the device until
-the chunk ends. One compile serves every chunk.
+dropped). Each chunk runs in ONE jitted call, sharded over the local devices on the env
+axis: a `lax.while_loop` over control steps whose body renders the agent view, builds the
+policy's observation exactly as training's data pipeline did (`observation.make_observe`),
+computes the actions and steps the physics, until every env is done (success or its task's
+horizon; `env.step` freezes finished envs) or `max_steps`. The first `video_slots` envs of
+every chunk also record their frames, masks and keypoints for the mp4s; nothing else leaves
+the device until the chunk ends. One compile serves every chunk.
 
 Randomness: episode (task t, j) draws from `fold_in(fold_in(key(seed), t), j)` only, so an
 episode's result does not depend on the chunk it runs in (the VLA is greedy, the expert's

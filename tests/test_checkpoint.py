@@ -1,8 +1,11 @@
-"""Checkpoints: exact round trip, refused mismatches, corrupt files, inference loading.
+"""Checkpoints: exact round trip, refused mismatches, corrupt files, inference loading, quiet
+logs.
 (Bit-exact resume of a SIGKILLed training run: tests/test_train_loop.py.)"""
 
+import logging
 import os
 
+import grain
 import jax
 import ml_collections
 import numpy as np
@@ -142,3 +145,40 @@ def test_init_from_pretrained_weights(tmp_path):
     f32, st32, _ = _trained(hidden=32, steps=0)
     with pytest.raises(ckpt_lib.CheckpointError, match="encoder/kernel: \\(4, 16\\)"):
         loop.load_pretrained(st32, path, allow_missing=())
+
+
+def test_opening_checkpoints_warns_of_nothing_and_orbax_info_can_be_dropped(tmp_path, caplog):
+    """Eval opens a training checkpoint (with its data item) read-only several times a run:
+    no Orbax warning each time. `quiet_orbax_logs` keeps Orbax's INFO records out of an
+    INFO-level entry point and lets everyone else's through."""
+    _, st, _ = _trained()
+    it = iter(grain.MapDataset.range(8).to_iter_dataset())
+    next(it)
+    ck = ckpt_lib.Checkpointer(str(tmp_path))
+    ck.save(3, st, config=_cfg(), data_iter=it)
+    ck.close()
+    assert os.path.isdir(tmp_path / "checkpoints" / "3" / ckpt_lib.DATA)
+
+    def orbax(level):
+        return [r.getMessage() for r in caplog.records
+                if r.levelno >= level and f"{os.sep}orbax{os.sep}" in r.pathname]
+
+    with caplog.at_level(logging.INFO, logger="absl"):
+        ckpt_lib.load_for_inference(str(tmp_path))
+        ckpt_lib.load_meta(str(tmp_path))
+    assert orbax(logging.INFO)           # Orbax does log at INFO here ...
+    assert orbax(logging.WARNING) == []  # ... and warns of nothing
+    caplog.clear()
+    absl_logger = logging.getLogger("absl")
+    ckpt_lib.quiet_orbax_logs()
+    ckpt_lib.quiet_orbax_logs()          # idempotent: one filter
+    try:
+        assert sum(isinstance(f, ckpt_lib._DropOrbaxInfo) for f in absl_logger.filters) == 1
+        with caplog.at_level(logging.INFO, logger="absl"):
+            ckpt_lib.load_for_inference(str(tmp_path))
+            absl_logger.info("not orbax")
+        assert orbax(logging.INFO) == []
+        assert "not orbax" in [r.getMessage() for r in caplog.records]
+    finally:
+        for f in [f for f in absl_logger.filters if isinstance(f, ckpt_lib._DropOrbaxInfo)]:
+            absl_logger.removeFilter(f)
