@@ -104,6 +104,7 @@ def _task_names(args, config) -> tuple[str, ...]:
 def main(argv=None):
     args = parse_args(argv)
     import jax
+    from oat_jax import annotate
     from oat_jax import checkpoint as ckpt_lib
     from oat_jax import evaluate as ev
     from oat_jax import observation
@@ -145,7 +146,6 @@ def main(argv=None):
             raise SystemExit("pass both --annotator_objects and --annotator_gripper")
         spec = observation.obs_spec_from_config(config, meta, annotator=with_annotator)
         if with_annotator:
-            from oat_jax import annotate
             annotator = annotate.load_annotator(args.annotator_objects, args.annotator_gripper,
                                                 mask_grid=spec.grid)
         agent = ev.vla_agent(policy)
