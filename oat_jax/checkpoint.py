@@ -46,13 +46,9 @@ class CheckpointError(RuntimeError):
     """A checkpoint that cannot be read, or that does not match what is being restored."""
 
 
-def _from_orbax(record: logging.LogRecord) -> bool:
-    return f"{os.sep}orbax{os.sep}" in record.pathname
-
-
 class _DropOrbaxInfo(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
-        return record.levelno >= logging.WARNING or not _from_orbax(record)
+        return record.levelno >= logging.WARNING or f"{os.sep}orbax{os.sep}" not in record.pathname
 
 
 def quiet_orbax_logs() -> None:
@@ -159,13 +155,11 @@ def _meta_dict(config, norm_stats: NormStats | None, tokenizer_bytes: bytes | No
     return meta
 
 
-def _item_handlers(with_data: bool) -> dict:
-    """Handlers by item name, so metadata and restores work in a fresh process."""
-    handlers = {MODEL: ocp.PyTreeCheckpointHandler(), OPT: ocp.PyTreeCheckpointHandler(),
-                META: ocp.JsonCheckpointHandler()}
-    if with_data:
-        handlers[DATA] = grain.checkpoint.CheckpointHandler()
-    return handlers
+def _item_handlers() -> dict:
+    """Handlers by item name, so metadata and restores work in a fresh process (every item
+    has one: Orbax warns of an item it cannot read, even one not asked for)."""
+    return {MODEL: ocp.PyTreeCheckpointHandler(), OPT: ocp.PyTreeCheckpointHandler(),
+            META: ocp.JsonCheckpointHandler(), DATA: grain.checkpoint.CheckpointHandler()}
 
 
 class Checkpointer:
@@ -183,7 +177,7 @@ class Checkpointer:
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep, create=True, enable_async_checkpointing=async_save)
         self._mgr = ocp.CheckpointManager(self.directory, options=options,
-                                          item_handlers=_item_handlers(with_data=True))
+                                          item_handlers=_item_handlers())
 
     # ---------------------------------------------------------------- queries
     def steps(self) -> list[int]:
@@ -317,14 +311,13 @@ def resolve(path: str, step: int | None = None) -> tuple[str, int]:
 
 
 def _reader(ckdir: str) -> ocp.CheckpointManager:
-    """A read-only manager. Every item has its handler (Orbax warns of an item it cannot
-    read, even one not asked for); save_interval_steps=0 is what read_only implies (Orbax
-    warns when it has to set it), and its notice that the directory is read only is dropped:
-    eval opens checkpoints read-only on purpose, several times a run."""
+    """A read-only manager. save_interval_steps=0 is what read_only implies (Orbax warns
+    when it has to set it), and its notice that the directory is read only is dropped: eval
+    opens checkpoints read-only on purpose, several times a run."""
     with _absl_at_least(logging.ERROR):
         return ocp.CheckpointManager(ckdir, options=ocp.CheckpointManagerOptions(
             create=False, read_only=True, save_interval_steps=0),
-            item_handlers=_item_handlers(with_data=True))
+            item_handlers=_item_handlers())
 
 
 def load_meta(path: str, step: int | None = None) -> dict:
