@@ -84,7 +84,9 @@ def build(args) -> tuple[vla_lib.VLAConfig, dict[str, tuple[Policy, int]]]:
     stats = A.compute_norm_stats(np.random.default_rng(0).uniform(-1, 1, (1000, 7)))
     fc = cfg.featurizer
     kw = dict(n_slots=cfg.n_slots, dtype=args.dtype)
-    out = {"labels": (Policy(model, tok, stats, prompt_len=32), 0)}
+    # --scan keeps the policies stacked (they would unstack a scanned model by default).
+    kw_pol = dict(prompt_len=32, unroll_layers=not args.scan)
+    out = {"labels": (Policy(model, tok, stats, **kw_pol), 0)}
 
     hfc, enc = helper_encoder(args.helper_vision, size, args.dtype, 1)
     if hfc.grid != fc.grid:
@@ -95,21 +97,21 @@ def build(args) -> tuple[vla_lib.VLAConfig, dict[str, tuple[Policy, int]]]:
     enc_apply, enc_state = annotate.module_apply(enc)
     one = annotate.make_annotator(enc_apply, obj, grip, encoder_params=enc_state)
     extra = n_params(nnx.state(enc)) + n_params(nnx.state(obj)) + n_params(nnx.state(grip))
-    out["helper"] = (Policy(model, tok, stats, annotate=one.policy_fn(), prompt_len=32), extra)
+    out["helper"] = (Policy(model, tok, stats, annotate=one.policy_fn(), **kw_pol), extra)
 
     _, enc2 = helper_encoder(args.helper_vision, size, args.dtype, 3)
     enc2_apply, enc2_state = annotate.module_apply(enc2)
     two = annotate.make_annotator(enc_apply, obj, grip, encoder_params=enc_state,
                                   gripper_encoder_apply=enc2_apply,
                                   gripper_encoder_params=enc2_state)
-    out["helper x2"] = (Policy(model, tok, stats, annotate=two.policy_fn(), prompt_len=32),
+    out["helper x2"] = (Policy(model, tok, stats, annotate=two.policy_fn(), **kw_pol),
                         extra + n_params(nnx.state(enc2)))
 
     sobj, sgrip = heads(fc.width, fc.grid, fc.patch_size, obj_preset="sim",
                         grip_preset="shared", seed=4, **kw)
     out["shared"] = (Policy(model, tok, stats,
                             annotate_features=annotate.shared_backbone(sobj, sgrip),
-                            prompt_len=32),
+                            **kw_pol),
                      n_params(nnx.state(sobj)) + n_params(nnx.state(sgrip)))
     return cfg, out
 

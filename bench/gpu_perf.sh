@@ -9,7 +9,7 @@ source "$(dirname "$0")/gpu_stage.sh"
 TRAIN_S=${1:-270}; LAT_S=${2:-150}; PEER_S=${3:-130}
 stage train $((TRAIN_S + 20)) python bench/train_throughput.py --preset=h100 \
   --time_budget_s="$TRAIN_S" --out="$OUT/train.jsonl"
-stage latency "$LAT_S" python bench/latency.py --scan_layers --batches=1,8,32 --iters=10 \
+stage latency "$LAT_S" python bench/latency.py --tokenizers=oat --batches=1,8 --iters=10 \
   --out="$OUT/latency.jsonl"
 stage peer "$PEER_S" python bench/peer_torch.py --preset=h100 --out="$OUT/peer.jsonl"
 tail -n 60 "$OUT/stages.log"

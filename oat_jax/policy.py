@@ -16,6 +16,10 @@ Two layers:
   wrappers that tokenise (cached per instruction), pad, and call the jitted `apply`. One
   compile per (batch size, prompt length).
 
+A model trained with `scan_layers` (stacked blocks) is run in the loop layout: the policy
+unstacks its weights once (`oat_jax.models.layout`), since stacked decoding measured 2.3x
+slower per action. `unroll_layers=False` keeps the stack (faster to compile).
+
 `load_policy(workdir)` restores a `train.py` checkpoint: weights, config, norm statistics and
 the tokenizer stored with it. A checkpoint without norm statistics, of another stage, or
 whose model config differs from an expected one, is refused with the differences named.
@@ -23,6 +27,7 @@ whose model config differs from an expected one, is refused with the differences
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Callable, Mapping, Sequence
 
 import jax
@@ -32,6 +37,7 @@ from flax import nnx
 
 from oat_jax import checkpoint as ckpt_lib
 from oat_jax.actions import NormStats, unnormalize
+from oat_jax.models import layout
 from oat_jax.models.vla import VLA, VLAConfig, build_vla
 from oat_jax.text import Tokenizer
 
@@ -46,7 +52,8 @@ class Policy:
 
     def __init__(self, model: VLA, tokenizer: Tokenizer, norm_stats: NormStats, *,
                  annotate: AnnotateFn | None = None,
-                 annotate_features: FeatureAnnotateFn | None = None, prompt_len: int = 64):
+                 annotate_features: FeatureAnnotateFn | None = None, prompt_len: int = 64,
+                 unroll_layers: bool = True):
         if annotate is not None and annotate_features is not None:
             raise ValueError("pass one of annotate (own encoders) and annotate_features "
                              "(the VLA's ViT features), not both")
@@ -58,8 +65,14 @@ class Policy:
         if tokenizer.vocab_size > model.llm.cfg.vocab_size:
             raise ValueError(f"tokenizer needs {tokenizer.vocab_size} ids, the LLM embeds "
                              f"{model.llm.cfg.vocab_size}")
+        if unroll_layers and model.cfg.scan_layers:
+            model = unrolled(model)
         self.cfg: VLAConfig = model.cfg
-        self.graphdef, self.state = nnx.split(model)
+        self.graphdef, state = nnx.split(model)
+        # Weights onto the device once: numpy leaves (a restored checkpoint holds them) would
+        # be copied there again on every call of the jitted apply.
+        self.state = jax.tree.map(lambda x: x if isinstance(x, jax.Array) else jnp.asarray(x),
+                                  state)
         self.tokenizer = tokenizer
         self.action_tokenizer = tokenizer.action_tokenizer
         self.norm_stats = norm_stats
@@ -147,8 +160,16 @@ def model_from_variables(model_cfg: Mapping[str, Any] | VLAConfig, variables: Ma
     return nnx.merge(graphdef, state)
 
 
+def unrolled(model: VLA) -> VLA:
+    """The same VLA in the loop layout (`scan_layers=False`); its weights are the stacked
+    model's, sliced per layer."""
+    variables = layout.unstack_layers(nnx.to_pure_dict(nnx.state(model)))
+    return model_from_variables(dataclasses.replace(model.cfg, scan_layers=False), variables)
+
+
 def load_policy(path: str, *, step: int | None = None, expect_model: Mapping | None = None,
-                annotate: AnnotateFn | None = None, prompt_len: int = 64) -> Policy:
+                annotate: AnnotateFn | None = None, prompt_len: int = 64,
+                unroll_layers: bool = True) -> Policy:
     """`Policy` from a VLA checkpoint written by `train.py` (or the OpenVLA importer).
 
     Args:
@@ -172,4 +193,5 @@ def load_policy(path: str, *, step: int | None = None, expect_model: Mapping | N
         raise ckpt_lib.CheckpointError(f"{path} holds no tokenizer")
     tokenizer = Tokenizer.from_bytes(*tok)
     model = model_from_variables(config.model, variables)
-    return Policy(model, tokenizer, stats, annotate=annotate, prompt_len=prompt_len)
+    return Policy(model, tokenizer, stats, annotate=annotate, prompt_len=prompt_len,
+                  unroll_layers=unroll_layers)

@@ -231,6 +231,8 @@ def test_eval_sees_the_training_frames_and_reproduces_training_actions(trained, 
         assert bool(rec["keypoints"][0][2]) == bool(sample["gripper_valid"])
     # 2. On those frames the trained policy takes its training actions (to the bin).
     policy, _, _ = ev.load_vla(workdir)
+    # Restored as numpy, held on the device (not copied there again on every call).
+    assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(policy.state))
     stats, tok = policy.norm_stats, policy.action_tokenizer
     for t in range(len(TASKS)):
         for e in range(EPISODES):

@@ -96,3 +96,57 @@ def test_shared_backbone_equals_labels_from_its_own_features(setup):
     with pytest.raises(ValueError, match="not both"):
         Policy(model, tok, stats, annotate=lambda im: None,
                annotate_features=annotate.shared_backbone(obj, grip))
+
+
+def test_unstack_layers_slices_each_stacked_container_per_layer():
+    from oat_jax.models.layout import unstack_layers
+    w = np.arange(2 * 3 * 4, dtype=np.float32).reshape(2, 3, 4)
+    s = np.arange(6.0).reshape(2, 3)
+    v = np.arange(10.0).reshape(5, 2)
+    top = np.ones(3)
+    tree = {"llm": {"layers": {"mlp": {"w": w}, "norm": {"scale": s}}, "norm": {"scale": top}},
+            "featurizer": {"vits": {0: {"blocks": {"a": v}, "pos_embed": top}}}}
+    got = unstack_layers(tree)
+    assert sorted(got["llm"]["layers"]) == [0, 1]
+    for i in range(2):
+        np.testing.assert_array_equal(got["llm"]["layers"][i]["mlp"]["w"], w[i])
+        np.testing.assert_array_equal(got["llm"]["layers"][i]["norm"]["scale"], s[i])
+    assert got["llm"]["norm"]["scale"] is top
+    blocks = got["featurizer"]["vits"][0]["blocks"]
+    assert sorted(blocks) == list(range(5))
+    np.testing.assert_array_equal(blocks[3]["a"], v[3])
+    assert got["featurizer"]["vits"][0]["pos_embed"] is top
+    with pytest.raises(ValueError, match="llm/layers is not a layer stack"):
+        unstack_layers({"llm": {"layers": {"a": w, "b": v}}})
+
+
+def test_scan_trained_model_runs_unrolled_with_the_same_actions(setup):
+    """A `scan_layers` model (stacked LLM and ViT blocks, with LoRA factors) becomes a
+    loop-layout policy holding the same weights per layer and giving the same actions as
+    the stacked policy."""
+    import dataclasses
+
+    import jax
+    tok, cfg, stats, _, _, x = setup
+    scfg = dataclasses.replace(cfg, scan_layers=True, lora_rank=4)
+    stacked_model = vla_lib.build_vla(scfg, seed=5)
+    # Nonzero LoRA factors (B starts at zero), so a per-layer mix-up would show.
+    lora = nnx.state(stacked_model, nnx.LoRAParam)
+    rng = np.random.default_rng(7)
+    nnx.update(stacked_model, jax.tree.map(
+        lambda a: (0.05 * rng.normal(size=a.shape)).astype(a.dtype), lora))
+    kept = Policy(stacked_model, tok, stats, prompt_len=32, unroll_layers=False)
+    loop = Policy(stacked_model, tok, stats, prompt_len=32)
+    assert kept.cfg.scan_layers and not loop.cfg.scan_layers
+    ref = nnx.to_pure_dict(nnx.state(stacked_model))
+    got = nnx.to_pure_dict(loop.state)
+    n_layers = scfg.llm_config.num_layers
+    assert sorted(got["llm"]["layers"]) == list(range(n_layers))
+    q = lambda d: d["self_attn"]["q_proj"]
+    for i in range(n_layers):
+        for name in ("kernel", "lora_a", "lora_b"):
+            np.testing.assert_array_equal(q(got["llm"]["layers"][i])[name],
+                                          q(ref["llm"]["layers"])[name][i])
+    args = (x["images"], INSTR[0], x["object_masks"], x["gripper_kp"], x["gripper_valid"])
+    want, acts = kept(*args), loop(*args)
+    np.testing.assert_allclose(acts, want, rtol=1e-5, atol=1e-6)

@@ -21,6 +21,7 @@ import jax
 import numpy as np
 
 from oat_jax.checkpoint import keypath_str
+from oat_jax.models.layout import STACKED, stacked_prefix_len
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,20 +46,6 @@ class Component:
 TABLES = ("embed_tokens", "pos_embed", "cls_token", "reg_token")
 
 
-# Containers whose blocks `scan_layers` stacks on a leading layer axis (nnx.vmap); '*' is
-# any one path part.
-STACKED = ("llm/layers", "*/vits/*/blocks")
-
-
-def _stacked_prefix(path: str, stacked: Sequence[str]) -> str | None:
-    parts = path.split("/")
-    for pat in stacked:
-        pp = pat.split("/")
-        if len(parts) > len(pp) and all(a == b or b == "*" for a, b in zip(parts, pp)):
-            return "/".join(parts[:len(pp)])
-    return None
-
-
 def unrolled_shapes(state, stacked: Sequence[str] = STACKED) -> dict[str, jax.ShapeDtypeStruct]:
     """`{path: ShapeDtypeStruct}` of a state in the unrolled (loop) layout.
 
@@ -72,10 +59,11 @@ def unrolled_shapes(state, stacked: Sequence[str] = STACKED) -> dict[str, jax.Sh
         if not hasattr(x, "shape"):
             continue
         path = keypath_str(p)
-        pre = _stacked_prefix(path, stacked)
-        if pre is None:
+        n = stacked_prefix_len(path.split("/"), stacked)
+        if n is None:
             out[path] = jax.ShapeDtypeStruct(x.shape, x.dtype)
             continue
+        pre = "/".join(path.split("/")[:n])
         rest = path[len(pre) + 1:]
         for i in range(x.shape[0]):
             out[f"{pre}/{i}/{rest}"] = jax.ShapeDtypeStruct(x.shape[1:], x.dtype)
