@@ -222,3 +222,24 @@ def test_tiny_variant_param_count_matches_timm():
     # count_params traces the scan layout; the loop layout must hold the same params.
     loop = sum(math.prod(x.shape) for x in jax.tree.leaves(param_shapes(cfg)))
     assert loop == count_params(cfg)
+
+
+def test_self_attention_padded_for_cudnn_equals_unpadded():
+    """The cuDNN path pads odd token counts (261 for DINOv2-reg) and masks the padding keys
+    by length: output and gradients equal plain attention (float64 numpy reference)."""
+    from oat_jax.models.vit import self_attention
+    rng = np.random.default_rng(0)
+    q, k, v = (rng.normal(size=(2, 13, 2, 8)).astype(np.float32) for _ in range(3))
+    logits = np.einsum("bqhd,bkhd->bhqk", q.astype(np.float64), k) / np.sqrt(8)
+    p = np.exp(logits - logits.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    want = np.einsum("bhqk,bkhd->bqhd", p, v.astype(np.float64))
+    got = self_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), pad_to=8)
+    assert got.shape == (2, 13, 2, 8)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5)
+    w = rng.normal(size=q.shape).astype(np.float32)
+    loss = lambda pad: lambda *a: jnp.sum(self_attention(*a, pad_to=pad) * w)
+    g_pad = jax.grad(loss(8), argnums=(0, 1, 2))(q, k, v)
+    g_ref = jax.grad(loss(1), argnums=(0, 1, 2))(q, k, v)
+    for a, b in zip(g_pad, g_ref):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)

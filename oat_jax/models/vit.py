@@ -152,6 +152,31 @@ class LayerScale(nnx.Module):
         return x * self.gamma[...].astype(x.dtype)
 
 
+# jax's cuDNN flash attention trains only on even sequence lengths, and DINOv2-reg has
+# 1 + 4 + 256 = 261 tokens (ViT-S/16 at 224 px 197): pad the tokens to this multiple there.
+CUDNN_TOKEN_MULTIPLE = 8
+
+
+def self_attention(q: jax.Array, k: jax.Array, v: jax.Array, impl: str | None = None,
+                   pad_to: int = 1) -> jax.Array:
+    """Unmasked attention over `(B, N, H, hd)` tokens -> `(B, N, H, hd)`.
+
+    With `pad_to > 1` and N not a multiple of it, the tokens are zero-padded to one; the
+    padding keys are masked out by length (`key_value_seq_lengths`, no bias array) and the
+    padding rows dropped, so the result equals the unpadded attention.
+    """
+    n = q.shape[1]
+    pad = -n % pad_to
+    if not pad:
+        return jax.nn.dot_product_attention(q, k, v, implementation=impl)
+    widths = ((0, 0), (0, pad), (0, 0), (0, 0))
+    q, k, v = (jnp.pad(t, widths) for t in (q, k, v))
+    lengths = jnp.full((q.shape[0],), n, jnp.int32)
+    out = jax.nn.dot_product_attention(q, k, v, key_value_seq_lengths=lengths,
+                                       implementation=impl)
+    return out[:, :n]
+
+
 class Attention(nnx.Module):
     """Multi-head self-attention with a fused qkv projection laid out as timm's."""
 
@@ -168,7 +193,8 @@ class Attention(nnx.Module):
         # timm: qkv(x).reshape(B, N, 3, heads, head_dim)
         qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # (B, N, H, hd)
-        out = jax.nn.dot_product_attention(q, k, v, implementation=self.attn_impl)
+        pad_to = CUDNN_TOKEN_MULTIPLE if self.attn_impl == "cudnn" else 1
+        out = self_attention(q, k, v, self.attn_impl, pad_to)
         return self.proj(out.reshape(b, n, d))
 
 
