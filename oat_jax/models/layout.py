@@ -22,7 +22,8 @@ STACKED = ("llm/layers", "*/vits/*/blocks")
 def stacked_prefix_len(parts: Sequence[Any], stacked: Sequence[str] = STACKED) -> int | None:
     """Length of the stacked container that path `parts` lies in (or is), else None.
 
-    `("llm", "layers", "attn", "q_proj", "kernel")` -> 2; `("llm", "norm", "scale")` -> None.
+    `("llm", "layers", "self_attn", "q_proj", "kernel")` -> 2;
+    `("llm", "norm", "scale")` -> None.
     """
     names = [str(p) for p in parts]
     for pat in stacked:
