@@ -12,6 +12,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # Several test files compile the same programs (MJX's step takes ~15-90 s on 2 cores): a
 # persistent compilation cache for this session lets later files reuse them. Fresh per
 # session, so no run depends on another's leftovers.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="oat_jax_xla_"))
+# Under pytest-xdist the workers inherit the controller's directory and share it. A size
+# limit turns on jax's file lock (the filelock package, a torch dependency) around cache
+# reads and writes: an unlocked write is not atomic, and another worker could read it half
+# written.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="oat_jax_xla_")
+os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(32 << 30))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
