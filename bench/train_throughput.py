@@ -123,6 +123,8 @@ class Group:
     attention: str = "auto"          # 'auto' (cudnn on GPU) | 'cudnn' | 'xla'
     lora_rank: int = 32
     lora_alpha: float = 16.0
+    lora_vision: bool = True         # LoRA on the ViTs and projector too (OpenVLA's); False:
+    #                                  both frozen, forward only: times what their backward costs
     text_len: int = 40
     devices: int = 0                 # the first n devices (0: all of them)
     fsdp: int = 1                    # mesh fsdp axis size (-1: all the group's devices)
@@ -178,7 +180,7 @@ def vla_config(g: Group, vocab: int, attention_impl: str | None) -> vla_lib.VLAC
         # the trained variables are cast to param_dtype in `model_fn`.
         param_dtype=g.frozen_dtype if lora else g.param_dtype, scan_layers=g.scan,
         remat=g.remat, attention_impl=attention_impl, lora_rank=g.lora_rank if lora else 0,
-        lora_alpha=g.lora_alpha)
+        lora_alpha=g.lora_alpha, lora_vision=g.lora_vision)
 
 
 def _cast_floating(tree, dtype):
@@ -521,6 +523,8 @@ def groups_from_args(a) -> list[Group]:
             if getattr(a, k) is not None}
     if a.scan is not None:
         over["scan"] = a.scan
+    if a.lora_vision is not None:
+        over["lora_vision"] = a.lora_vision
     if a.preset:
         groups = list(PRESETS[a.preset])
         if a.sizes:
@@ -611,7 +615,7 @@ def _fmt(v, spec):
 
 # Fields that tell one group's rows from another's (everything but the batch).
 GROUP_FIELDS = ("size", "tokenizer", "mode", "remat", "scan", "attention", "param_dtype",
-                "devices", "fsdp")
+                "devices", "fsdp", "lora_vision")
 
 
 def _gkey(r: dict) -> tuple:
@@ -684,6 +688,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--attention", default=None, choices=["auto", "cudnn", "xla"])
     p.add_argument("--lora_rank", type=int, default=None)
     p.add_argument("--lora_alpha", type=float, default=None)
+    p.add_argument("--lora_vision", default=None,
+                   type=lambda s: s.lower() in ("1", "true", "yes"),
+                   help="LoRA on the ViTs and projector (true, OpenVLA's recipe) or both "
+                        "frozen (false)")
     p.add_argument("--text_len", type=int, default=None, help="token row length (40)")
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--iters", type=int, default=None, help="timed windows")

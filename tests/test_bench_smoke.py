@@ -35,8 +35,11 @@ tt = _load("train_throughput")
 peer = _load("peer_torch")
 
 
-def hand_flops(tokenizer: str, lora: bool, vocab: int, text_len: int, rank: int = 32) -> float:
-    """Training FLOPs of one sample of the 'tiny' size (vit-tiny-test + llama-tiny-test)."""
+def hand_flops(tokenizer: str, lora: bool, vocab: int, text_len: int, rank: int = 32,
+               lora_vision: bool = True) -> float:
+    """Training FLOPs of one sample of the 'tiny' size (vit-tiny-test + llama-tiny-test).
+    `lora_vision=False`: the ViT and the projector have no adapters and, with nothing before
+    them training, run their forward only."""
     v, c = vit_config("vit-tiny-test"), llama_config("llama-tiny-test")
     hp = v.image_size // v.patch_size
     patches, prefix = hp * hp, 1 + v.reg_tokens
@@ -61,17 +64,20 @@ def hand_flops(tokenizer: str, lora: bool, vocab: int, text_len: int, rank: int 
         return fwd, (n_tr / n_all if lora else 1.0)
 
     w, m = v.width, v.mlp_dim
-    vit_lin = [lin(w, 3 * w), lin(w, w), lin(w, m), lin(m, w)] * run_blocks
+    vlin = lin if lora_vision else (lambda i, o: (i * o, 0))
+    vit_lin = [vlin(w, 3 * w), vlin(w, w), vlin(w, m), vlin(m, w)] * run_blocks
     d, f, kv = c.hidden_size, c.intermediate_size, c.num_kv_heads * hd
     llm_lin = [lin(d, d), lin(d, kv), lin(d, kv), lin(d, d), lin(d, f), lin(d, f),
                lin(f, d)] * c.num_layers
     parts = [
         component(vit_lin, patches + prefix, 4.0 * run_blocks * (patches + prefix) ** 2 * w,
                   conv=v.patch_size ** 2 * 3 * w),
-        component([lin(w, d), lin(d, d)], visual),                       # projector
+        component([vlin(w, d), vlin(d, d)], visual),                     # projector
         component(llm_lin, seq, 4.0 * c.num_layers * seq ** 2 * d, head=lin(d, vocab)),
     ]
-    return sum(fwd * (2.0 + share) for fwd, share in parts)
+    frozen_front = 2 if (lora and not lora_vision) else 0    # ViT, projector: forward only
+    return sum(fwd * (1.0 if i < frozen_front else 2.0 + share)
+               for i, (fwd, share) in enumerate(parts))
 
 
 @pytest.fixture(scope="module")
@@ -112,9 +118,11 @@ def test_train_flops_equal_hand_count(train_rows):
         assert r["flops_per_sample"] == pytest.approx(want, rel=1e-12), r
 
 
-def test_flops_same_in_unrolled_layout():
-    """The count does not depend on scan_layers (stacked leaves are unrolled first)."""
-    g = dataclasses.replace(tt.CPU_SMOKE_GROUPS[0], scan=False)
+@pytest.mark.parametrize("lora_vision", [True, False])
+def test_flops_same_in_unrolled_layout(lora_vision):
+    """The count does not depend on scan_layers (stacked leaves are unrolled first); with
+    frozen ViTs (`lora_vision=False`) they count a forward pass only."""
+    g = dataclasses.replace(tt.CPU_SMOKE_GROUPS[0], scan=False, lora_vision=lora_vision)
     tok = tt._local_tokenizer()
     vocab = -(-tok.vocab_size // 64) * 64
     cfg = tt.vla_config(g, vocab, None)
@@ -123,7 +131,8 @@ def test_flops_same_in_unrolled_layout():
     factory = tt.state_lib.StateFactory(tt.make_model_fn(cfg, trainable, g.param_dtype), tx,
                                         tt.mesh_lib.make_mesh(), trainable=trainable)
     got = tt.train_flops_per_sample(cfg, factory, g.text_len, 16)
-    assert got == pytest.approx(hand_flops("oat", True, vocab, g.text_len), rel=1e-12)
+    assert got == pytest.approx(hand_flops("oat", True, vocab, g.text_len,
+                                           lora_vision=lora_vision), rel=1e-12)
     # LoRA trains in float32 over bfloat16 base weights.
     assert {x.dtype for x in jax.tree.leaves(factory.abstract.params)} == {np.dtype("float32")}
     assert {x.dtype for x in jax.tree.leaves(factory.abstract.frozen)} == {np.dtype("bfloat16")}
