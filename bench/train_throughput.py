@@ -518,13 +518,10 @@ def _time_steps(compiled, state, batch, opts):
 
 # ----------------------------------------------------------------------------- grid
 def groups_from_args(a) -> list[Group]:
-    over = {k: getattr(a, k) for k in ("param_dtype", "frozen_dtype", "dtype", "remat",
-                                       "attention", "lora_rank", "lora_alpha", "text_len")
+    over = {k: getattr(a, k) for k in ("param_dtype", "frozen_dtype", "dtype", "remat", "scan",
+                                       "attention", "lora_rank", "lora_alpha", "lora_vision",
+                                       "text_len")
             if getattr(a, k) is not None}
-    if a.scan is not None:
-        over["scan"] = a.scan
-    if a.lora_vision is not None:
-        over["lora_vision"] = a.lora_vision
     if a.preset:
         groups = list(PRESETS[a.preset])
         if a.sizes:
@@ -670,6 +667,10 @@ def summary(rows: Sequence[dict]) -> str:
 
 
 # ----------------------------------------------------------------------------- main
+def _flag(s: str) -> bool:
+    return s.lower() in ("1", "true", "yes")
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", choices=sorted(PRESETS), default=None)
@@ -683,13 +684,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--frozen_dtype", default=None, help="LoRA base weights (bfloat16)")
     p.add_argument("--dtype", default=None, help="compute dtype (bfloat16)")
     p.add_argument("--remat", default=None, choices=["none", "full", "dots"])
-    p.add_argument("--scan", default=None, type=lambda s: s.lower() in ("1", "true", "yes"),
+    p.add_argument("--scan", default=None, type=_flag,
                    help="scan over layers/blocks (true|false)")
     p.add_argument("--attention", default=None, choices=["auto", "cudnn", "xla"])
     p.add_argument("--lora_rank", type=int, default=None)
     p.add_argument("--lora_alpha", type=float, default=None)
     p.add_argument("--lora_vision", default=None,
-                   type=lambda s: s.lower() in ("1", "true", "yes"),
+                   type=_flag,
                    help="LoRA on the ViTs and projector (true, OpenVLA's recipe) or both "
                         "frozen (false)")
     p.add_argument("--text_len", type=int, default=None, help="token row length (40)")
@@ -697,7 +698,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--iters", type=int, default=None, help="timed windows")
     p.add_argument("--window", type=int, default=None, help="steps per timed window")
     p.add_argument("--time_budget_s", type=float, default=None, help="0: unlimited")
-    p.add_argument("--isolate", default=None, type=lambda s: s.lower() in ("1", "true", "yes"),
+    p.add_argument("--isolate", default=None, type=_flag,
                    help="one subprocess per group (true|false)")
     p.add_argument("--parallel_compile", type=int, default=None, help="compile threads")
     p.add_argument("--cache_dir", default=None, help="persistent XLA compilation cache")
@@ -705,7 +706,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="peak FLOP/s of one device for MFU (default: by device kind)")
     p.add_argument("--xla_flags", default=None, help="appended to XLA_FLAGS")
     p.add_argument("--fast_compile", default=None,
-                   type=lambda s: s.lower() in ("1", "true", "yes"),
+                   type=_flag,
                    help="XLA backend optimisation level 0: quicker compiles, slower steps "
                         "(smoke tests only)")
     p.add_argument("--out", default="", help="JSON lines of all rows")

@@ -70,9 +70,9 @@ class Policy:
         self.cfg: VLAConfig = model.cfg
         self.graphdef, state = nnx.split(model)
         # Weights onto the device once: numpy leaves (a restored checkpoint holds them) would
-        # be copied there again on every call of the jitted apply.
-        self.state = jax.tree.map(lambda x: x if isinstance(x, jax.Array) else jnp.asarray(x),
-                                  state)
+        # be copied there again on every call of the jitted apply. jax.Arrays stay as they
+        # are, sharding included.
+        self.state = jax.device_put(state)
         self.tokenizer = tokenizer
         self.action_tokenizer = tokenizer.action_tokenizer
         self.norm_stats = norm_stats

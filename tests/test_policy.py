@@ -1,4 +1,7 @@
 """Policy: decode + unnormalise chain, batching, refusals."""
+import dataclasses
+
+import jax
 import numpy as np
 import pytest
 from flax import nnx
@@ -124,9 +127,6 @@ def test_scan_trained_model_runs_unrolled_with_the_same_actions(setup):
     """A `scan_layers` model (stacked LLM and ViT blocks, with LoRA factors) becomes a
     loop-layout policy holding the same weights per layer and giving the same actions as
     the stacked policy."""
-    import dataclasses
-
-    import jax
     tok, cfg, stats, _, _, x = setup
     scfg = dataclasses.replace(cfg, scan_layers=True, lora_rank=4)
     stacked_model = vla_lib.build_vla(scfg, seed=5)

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from typing import Any, Mapping, Sequence
 
+from flax import traverse_util
+
 # Containers whose blocks `scan_layers` stacks; '*' matches any one path part.
 STACKED = ("llm/layers", "*/vits/*/blocks")
 
@@ -33,22 +35,6 @@ def stacked_prefix_len(parts: Sequence[Any], stacked: Sequence[str] = STACKED) -
     return None
 
 
-def _leaves(node: Any, prefix: tuple = ()) -> list[tuple[tuple, Any]]:
-    if isinstance(node, Mapping):
-        return [kv for k, v in node.items() for kv in _leaves(v, prefix + (k,))]
-    return [(prefix, node)]
-
-
-def _nest(items: Sequence[tuple[tuple, Any]]) -> dict:
-    out: dict = {}
-    for path, x in items:
-        d = out
-        for k in path[:-1]:
-            d = d.setdefault(k, {})
-        d[path[-1]] = x
-    return out
-
-
 def unstack_layers(tree: Mapping, stacked: Sequence[str] = STACKED) -> dict:
     """A nested pure dict (`nnx.to_pure_dict`, or `checkpoint.load_for_inference`) in the
     stacked layout -> the loop layout.
@@ -64,13 +50,14 @@ def unstack_layers(tree: Mapping, stacked: Sequence[str] = STACKED) -> dict:
         if not isinstance(node, Mapping):
             return node
         if stacked_prefix_len(parts, stacked) == len(parts) and parts:
-            leaves = _leaves(node)
-            counts = {tuple(getattr(x, "shape", ()))[:1] for _, x in leaves}
+            leaves = traverse_util.flatten_dict(node)
+            counts = {tuple(getattr(x, "shape", ()))[:1] for x in leaves.values()}
             if len(counts) != 1 or counts == {()}:
                 raise ValueError(f"{'/'.join(map(str, parts))} is not a layer stack: leading "
                                  f"dims {sorted(counts)}")
             (n,), = counts
-            return {i: _nest([(p, x[i]) for p, x in leaves]) for i in range(n)}
+            return {i: traverse_util.unflatten_dict({p: x[i] for p, x in leaves.items()})
+                    for i in range(n)}
         return {k: walk(v, parts + (k,)) for k, v in node.items()}
 
     return walk(tree, ())

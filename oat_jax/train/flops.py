@@ -59,12 +59,12 @@ def unrolled_shapes(state, stacked: Sequence[str] = STACKED) -> dict[str, jax.Sh
         if not hasattr(x, "shape"):
             continue
         path = keypath_str(p)
-        n = stacked_prefix_len(path.split("/"), stacked)
+        parts = path.split("/")
+        n = stacked_prefix_len(parts, stacked)
         if n is None:
             out[path] = jax.ShapeDtypeStruct(x.shape, x.dtype)
             continue
-        pre = "/".join(path.split("/")[:n])
-        rest = path[len(pre) + 1:]
+        pre, rest = "/".join(parts[:n]), "/".join(parts[n:])
         for i in range(x.shape[0]):
             out[f"{pre}/{i}/{rest}"] = jax.ShapeDtypeStruct(x.shape[1:], x.dtype)
     return out
