@@ -65,14 +65,12 @@ def maybe_generate(config) -> None:
     from oat_jax.data import hdf5
     if not gen.enabled or os.path.exists(os.path.join(out, hdf5.DATASET_INFO)):
         return
-    resolution = gen.get("resolution", 0) or config.model.image_size
     if jax.process_index() == 0:
         from oat_jax.sim import generate  # the one place training meets the simulator
+        kwargs = generate.config_kwargs(config)
         logging.info("generating a simulator dataset in %s (%s, %d demos per task, %d px)",
-                     out, gen.suites, gen.demos_per_task, resolution)
-        generate.generate(suites=tuple(gen.suites), demos_per_task=gen.demos_per_task,
-                          resolution=resolution, out=out, seed=gen.seed,
-                          batch_size=gen.batch_size)
+                     out, gen.suites, gen.demos_per_task, kwargs["resolution"])
+        generate.generate(**kwargs)
     if jax.process_count() > 1:
         multihost_utils.sync_global_devices("dataset generated")
 

@@ -2,7 +2,9 @@
 # One GPU call for issues #9 and #5: sim_small patches vs oat through experiments/sim_claims.py
 # (shared four-suite dataset generated first), then short object-model / gripper-detector
 # runs on the same dataset scored on held-out episodes by oat_jax.annotator_eval. Every
-# stage has its own cap; small files come back as one tarball ($OUT/claims.tgz).
+# stage has its own cap; small files come back as one tarball ($OUT/claims.tgz). No mp4s:
+# the GPU image has no imageio-ffmpeg. The helper caps cover ~45 s of process start and
+# compile and ~35 steps/s (session 29, H200: their input pipeline, not the GPU, sets it).
 #
 #   bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
 set -u
@@ -14,12 +16,12 @@ stage claims $((CLAIMS_S + 15)) python experiments/sim_claims.py --config=config
   --variants=patches,oat --seeds=0 --steps=1500 --eval_every=750 --episodes_per_task=5 \
   --suites=spatial,object,goal,long --eval_batch_size=200 --out=runs/claims \
   --time_budget_s="$CLAIMS_S" --set "data.paths=$DATA" --set data.generate.demos_per_task=20 \
-  --set data.generate.batch_size=400
+  --set data.generate.batch_size=400 --set data.generate.videos=False
 H="--config.data.paths=$DATA --config.data.generate.enabled=False --config.train.steps=$HSTEPS \
   --config.train.warmup=200 --config.train.log_every=100 --config.train.ckpt_every=$HSTEPS \
   --config.train.tqdm=False"
-stage objects 90 python train.py --config=configs/objects_sim.py --workdir=runs/objects $H
-stage gripper 60 python train.py --config=configs/gripper_sim.py --workdir=runs/gripper $H
+stage objects 150 python train.py --config=configs/objects_sim.py --workdir=runs/objects $H
+stage gripper 120 python train.py --config=configs/gripper_sim.py --workdir=runs/gripper $H
 stage heldout 40 python -m oat_jax.sim.generate --suites=spatial,object,goal,long \
   --demos_per_task=1 --resolution=128 --out=data/heldout128 --seed=7 --batch_size=400 --videos=0
 stage annot 40 python -m oat_jax.annotator_eval --objects=runs/objects --gripper=runs/gripper \

@@ -62,7 +62,7 @@ def base() -> ml_collections.ConfigDict:
     d.crop_shared_offset = True        # dlimp's equal x/y crop offsets (OpenVLA's quirk)
     d.masks = "oracle"                 # 'dataset' | 'oracle' | 'none'
     d.keypoints = "oracle"             # 'dataset' | 'oracle' | 'none'
-    d.num_workers = 0                  # Grain worker processes (0: threads only)
+    d.num_workers = 0                  # Grain worker processes (0: threads only; -1: auto)
     d.read_threads = 2
     d.prefetch = 4
     d.generate = gen = ml_collections.ConfigDict()  # train.py makes this dataset if absent
@@ -72,6 +72,7 @@ def base() -> ml_collections.ConfigDict:
     gen.seed = 0
     gen.resolution = 0                 # px; 0 = model.image_size (else set data.resize)
     gen.batch_size = 8
+    gen.videos = True                  # one mp4 per task beside the task files (needs ffmpeg)
 
     c.tokenizer = t = ml_collections.ConfigDict()
     t.kind = "local"                   # 'local' (trained from the instructions) | 'llama2'

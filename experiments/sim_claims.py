@@ -678,13 +678,10 @@ class Driver:
 def dataset_worker(job: dict) -> int:
     """Generates (or completes) the shared dataset as train.py's `maybe_generate` would."""
     config = resolve_config(job["config"], job["overrides"])
-    gen, out = config.data.generate, config.data.paths[0]
     from oat_jax.sim import generate
     # maybe_generate's call; called directly because maybe_generate skips a directory that
     # has any task file, which leaves a generation killed half-way incomplete for good.
-    generate.generate(suites=tuple(gen.suites), demos_per_task=gen.demos_per_task,
-                      resolution=config.model.image_size, out=out, seed=gen.seed,
-                      batch_size=gen.batch_size)
+    generate.generate(**generate.config_kwargs(config))
     return 0
 
 

@@ -637,6 +637,8 @@ def evaluate(agent: Agent, spec: ObsSpec, settings: EvalSettings, out_dir: str |
     """Runs the episodes; builds the report (`summarize` + timing + settings + `info`, e.g.
     the checkpoint); with `dataset_info` compares to generation (`compare_to_generation`);
     with `out_dir` writes the videos and `report.json` there."""
+    if out_dir is not None and settings.videos_per_task:  # fail before the rollouts
+        generate.require_video_writer("eval videos (videos_per_task > 0)")
     rollout = rollout or build_rollout(agent, spec, settings, annotator=annotator)
     episodes = run_episodes(agent, spec, settings, annotator=annotator, rollout=rollout,
                             progress=progress)

@@ -144,3 +144,26 @@ def test_names_and_task_selection():
         gen.select_tasks(["kitchen"])
     with pytest.raises(ValueError, match="demos_per_task must be >= 1"):
         gen.generate(task_names=[TASK], demos_per_task=0, out="/nonexistent")
+
+
+def test_missing_video_writer_fails_before_any_simulation(tmp_path, monkeypatch):
+    import sys
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # `import` now raises
+    out = tmp_path / "gen"
+    with pytest.raises(RuntimeError, match="imageio-ffmpeg.*--videos=0"):
+        gen.generate(task_names=[TASK], demos_per_task=1, resolution=RES, out=str(out))
+    assert not out.exists()  # raised before the output directory or any episode
+    with pytest.raises(RuntimeError, match="imageio-ffmpeg"):
+        gen.write_mp4(str(tmp_path / "v.mp4"), np.zeros((2, 16, 16, 3), np.uint8), fps=10)
+
+
+def test_config_kwargs_from_a_training_config():
+    import ml_collections
+    c = ml_collections.ConfigDict({
+        "model": {"image_size": 96}, "data": {"paths": ("data/x", "data/y"), "generate": {
+            "suites": ["goal"], "demos_per_task": 3, "seed": 4, "resolution": 0,
+            "batch_size": 5, "videos": False}}})
+    assert gen.config_kwargs(c) == dict(suites=("goal",), demos_per_task=3, resolution=96,
+                                        out="data/x", seed=4, batch_size=5, videos=False)
+    c.data.generate.resolution = 64
+    assert gen.config_kwargs(c)["resolution"] == 64

@@ -202,9 +202,21 @@ def _write_task(out: str, task: tasks.Task, demos: list[dict], env: env_lib.Env,
     return {"file": os.path.relpath(path, out), "first_frame": demos[0][hdf5.AGENTVIEW_RGB][0]}
 
 
+def require_video_writer(what: str = "videos") -> None:
+    """Raises before any work is done when mp4s cannot be written (no imageio-ffmpeg)."""
+    try:
+        import imageio_ffmpeg  # noqa: F401  (imageio's FFMPEG plugin needs it)
+    except ImportError as e:
+        raise RuntimeError(
+            f"{what} need imageio-ffmpeg to write mp4s (pip install imageio-ffmpeg, a "
+            "dependency of this package); or turn them off: generate --videos=0, "
+            "config data.generate.videos=False, eval --videos_per_task=0") from e
+
+
 def write_mp4(path: str, frames: np.ndarray, fps: float) -> None:
     """(T, H, W, 3) uint8 -> H.264 mp4, atomically (temp file with an .mp4 suffix, renamed)."""
     import imageio.v2 as imageio
+    require_video_writer()
     with fileio.atomic_path(path, suffix=".mp4") as tmp, warnings.catch_warnings():
         # ffmpeg runs as a subprocess; Python warns about fork under JAX's threads, but
         # the child execs ffmpeg at once and touches no JAX state.
@@ -255,6 +267,17 @@ def select_tasks(suites: Sequence[str] = tasks.SUITES,
     return [t for s in suites for t in tasks.suite(s)]
 
 
+def config_kwargs(config) -> dict[str, Any]:
+    """`generate`'s arguments from a training config (its `data.generate` and `data.paths[0]`).
+
+    `data.generate.resolution` 0 means the model's `image_size`."""
+    gen = config.data.generate
+    return dict(suites=tuple(gen.suites), demos_per_task=gen.demos_per_task,
+                resolution=gen.get("resolution", 0) or config.model.image_size,
+                out=config.data.paths[0], seed=gen.seed, batch_size=gen.batch_size,
+                videos=bool(gen.get("videos", True)))
+
+
 def generate(suites: Sequence[str] = tasks.SUITES, demos_per_task: int = 50,
              resolution: int = 224, out: str = "data/sim", seed: int = 0,
              batch_size: int = 64, *, task_names: Sequence[str] | None = None,
@@ -278,6 +301,8 @@ def generate(suites: Sequence[str] = tasks.SUITES, demos_per_task: int = 50,
     """
     if demos_per_task < 1:
         raise ValueError(f"demos_per_task must be >= 1, got {demos_per_task}")
+    if videos:  # fail now, not after the first task's simulation
+        require_video_writer("generate's per-task videos")
     t_start = time.time()
     chosen = select_tasks(suites, task_names)
     os.makedirs(out, exist_ok=True)
