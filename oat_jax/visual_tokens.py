@@ -201,10 +201,19 @@ def label_masks(labels, n_slots: int, grid_hw: Sequence[int], *, num_labels: int
     big = max(int(num_labels), n_slots)
     lab = xp.where((lab < 0) | (lab >= big), background, lab)
     ids = xp.arange(big)
-    onehot = (lab[..., None] == ids).astype(xp.float32)                   # (..., H, W, L)
-    lead = onehot.shape[:-3]
-    frac = onehot.reshape(*lead, hp, h // hp, wp, w // wp, big).mean(axis=(-4, -2))
-    frac = frac.reshape(*lead, hp * wp, big)                              # (..., K, L)
+    lead = lab.shape[:-2]
+    if xp is np:  # the data pipeline's hot path: count (patch, label) pairs, no one-hot
+        patch = ((np.arange(h) // (h // hp))[:, None] * wp + np.arange(w) // (w // wp))
+        frame = np.arange(int(np.prod(lead)), dtype=np.int64).reshape(*lead, 1, 1)
+        pairs = (frame * (hp * wp) + patch) * big + lab
+        counts = np.bincount(pairs.ravel(), minlength=int(np.prod(lead)) * hp * wp * big)
+        # count / n in float32 is the one-hot mean's value exactly (integer sums < 2^24).
+        frac = (counts.astype(np.float32) / np.float32((h // hp) * (w // wp))).reshape(
+            *lead, hp * wp, big)                                          # (..., K, L)
+    else:
+        onehot = (lab[..., None] == ids).astype(xp.float32)               # (..., H, W, L)
+        frac = onehot.reshape(*lead, hp, h // hp, wp, w // wp, big).mean(axis=(-4, -2))
+        frac = frac.reshape(*lead, hp * wp, big)                          # (..., K, L)
     is_obj = ids >= first_object
     present = (frac.sum(-2) > 0) & is_obj                                 # (..., L)
     rank = xp.cumsum(present.astype(xp.int32), axis=-1) - 1

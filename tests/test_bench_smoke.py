@@ -230,3 +230,25 @@ def test_scaling_runs_on_fake_devices(tmp_path):
     assert [(r["n_devices"], r["batch"], r["status"]) for r in rows] == [(1, 2, "ok"),
                                                                          (2, 4, "ok")]
     assert all(np.isfinite(r["loss"]) for r in rows)
+
+
+def test_loader_throughput_runs_the_train_loader(tmp_path):
+    """bench/loader_throughput.py on configs/tiny.py over a 2-task dataset: one row naming
+    the dataset's frame count and the config's loader settings, with both timings."""
+    import subprocess
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    import train_testlib as tl
+    data = tl.write_dataset(str(tmp_path / "data"), n_tasks=2, demos=2, length=8)
+    out = tmp_path / "rows.jsonl"
+    cmd = [sys.executable, os.path.join(ROOT, "bench", "loader_throughput.py"),
+           "--config=" + os.path.join(ROOT, "configs", "tiny.py"),
+           f"--config.data.paths=('{data}',)", "--config.data.generate.enabled=False",
+           "--config.train.batch_size=4", "--samples=10", "--repeats=1", "--workers=0",
+           "--batches=2", "--warmup=1", f"--out={out}"]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=300,
+                   env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    (row,) = [json.loads(line) for line in open(out)]
+    assert row["frames"] == 2 * 2 * 8 and row["batch"] == 4
+    assert row["masks"] == "oracle" and row["image_size"] == 64
+    assert row["us_per_sample"] > 0 and set(row["pipeline"]) == {"0"}
+    assert row["pipeline"]["0"] > 0

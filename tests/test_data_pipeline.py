@@ -219,3 +219,11 @@ def test_bad_datasets_fail_clearly(tmp_path):
         stats_lib.compute_stats(pipeline.open_task_files(nan))
     with pytest.raises(ValueError, match="data.masks"):
         pipeline.PipelineSpec(image_size=64, patch_size=8, masks="sam")
+
+
+def test_auto_workers_and_bad_num_workers(tmp_path):
+    # All CPUs but 2, at least 1, at most 16.
+    assert [pipeline.auto_workers(c) for c in (1, 2, 3, 16, 64)] == [1, 1, 1, 14, 16]
+    with pytest.raises(ValueError, match="num_workers must be >= -1"):
+        pipeline.make_dataset(None, np.zeros((4, 3), np.int64), global_batch=2, seed=0,
+                              num_workers=-2)

@@ -107,8 +107,15 @@ def test_taskfile_pickles_without_handle(tmp_path, demos):
     hdf5.write_task_file(path, demos[:2], INFO)
     tf = hdf5.TaskFile(path)
     tf.read(0, hdf5.ACTIONS)  # opens the handle
+    assert tf._datasets  # the read cached its dataset handle ...
     clone = pickle.loads(pickle.dumps(tf))
-    assert clone._handle is None
+    assert clone._handle is None and clone._datasets == {}  # ... which does not travel
+    # A demo's index and its name read through one cached handle, with the same frames.
+    name = clone.demo_names[1]
+    np.testing.assert_array_equal(clone.read(name, hdf5.ACTIONS), demos[1][hdf5.ACTIONS])
+    np.testing.assert_array_equal(clone.read(1, hdf5.ACTIONS, slice(2, 5)),
+                                  demos[1][hdf5.ACTIONS][2:5])
+    assert list(clone._datasets) == [(name, hdf5.ACTIONS)]
     np.testing.assert_array_equal(clone.read(1, hdf5.EE_POS), demos[1][hdf5.EE_POS])
     with pytest.raises(IndexError, match="demo 2 out of range"):
         clone.read(2, hdf5.ACTIONS)

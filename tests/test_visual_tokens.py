@@ -248,5 +248,25 @@ def test_label_masks_assigns_visible_objects_to_slots():
     np.testing.assert_allclose(np.asarray(jitted)[1], ref_label_masks(b, 6, (4, 6)), atol=1e-6)
     with pytest.raises(ValueError, match="does not divide"):
         vt.label_masks(jnp.zeros((10, 10), int), 3, (4, 4), num_labels=3)
+    with pytest.raises(ValueError, match="does not divide"):
+        vt.label_masks(np.zeros((10, 10), int), 3, (4, 4), xp=np)
     with pytest.raises(ValueError, match="static num_labels"):
         vt.label_masks(jnp.zeros((8, 8), int), 3, (4, 4))
+
+
+def test_label_masks_numpy_counts_equal_the_jitted_one_hot_path():
+    """The data pipeline's numpy path (per-patch label counts) gives the rollout's jnp
+    values bit for bit, on a single frame and on (2, 3) frames, with labels outside
+    [0, num_labels) folding into the background."""
+    rng = np.random.default_rng(11)
+    for shape in ((32, 48), (2, 3, 32, 48)):
+        seg = rng.integers(-2, 21, size=shape)
+        want = np.asarray(jax.jit(lambda s: vt.label_masks(s, 7, (4, 6), num_labels=18))(
+            jnp.asarray(seg)))
+        got = vt.label_masks(seg, 7, (4, 6), num_labels=18, xp=np)
+        assert got.dtype == np.float32 and got.shape == (*shape[:-2], 7, 24)
+        np.testing.assert_array_equal(got, want)
+        flat = seg.reshape(-1, *shape[-2:])
+        ref = np.where((flat < 0) | (flat >= 18), 0, flat)
+        np.testing.assert_allclose(got.reshape(-1, 7, 24)[-1], ref_label_masks(ref[-1], 7, (4, 6)),
+                                   atol=1e-6)

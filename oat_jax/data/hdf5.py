@@ -397,6 +397,9 @@ class TaskFile:
                                 for k, v in grp.attrs.items()}
         self._handle: h5py.File | None = None
         self._pid: int | None = None
+        # (demo name, key) -> h5py.Dataset: an h5py path lookup costs more than reading a
+        # 128 px frame, and the loader reads 2-4 keys per sample.
+        self._datasets: dict[tuple[str, str], h5py.Dataset] = {}
 
     @property
     def num_demos(self) -> int:
@@ -414,7 +417,22 @@ class TaskFile:
         if self._handle is None or self._pid != os.getpid():
             self._handle = h5py.File(self.path, "r")
             self._pid = os.getpid()
+            self._datasets = {}  # handles of another process's file are not ours
         return self._handle
+
+    def _dataset(self, demo: int | str, key: str) -> h5py.Dataset:
+        """The cached dataset `key` of one demo; names the demo's keys when it has no `key`."""
+        name = self.demo_names[demo] if isinstance(demo, (int, np.integer)) and (
+            0 <= demo < self.num_demos) else demo
+        self._file()  # (re)opens, and drops the cache, in a new process
+        ds = self._datasets.get((name, key))
+        if ds is None:
+            ep = self._demo(demo)
+            if key not in ep:
+                raise KeyError(f"{self.path} {ep.name.split('/')[-1]}: no key {key!r} "
+                               f"(has {self.keys(demo)})")
+            ds = self._datasets[(name, key)] = ep[key]
+        return ds
 
     def _demo(self, demo: int | str) -> h5py.Group:
         if isinstance(demo, (int, np.integer)):
@@ -443,14 +461,10 @@ class TaskFile:
         AGENTVIEW_RGB, (n, H, W, 3) for a slice. flip_vertical (default: the file's) flips
         image keys upside down; it is an error to ask for it on a non-image key.
         """
-        ep = self._demo(demo)
-        if key not in ep:
-            raise KeyError(f"{self.path} {ep.name.split('/')[-1]}: no key {key!r} "
-                           f"(has {self.keys(demo)})")
         if flip_vertical and key not in IMAGE_KEYS:
             raise ValueError(f"flip_vertical applies to image keys {IMAGE_KEYS}, not {key!r}")
         flip = self.flip_vertical if flip_vertical is None else flip_vertical
-        arr = ep[key][index]
+        arr = self._dataset(demo, key)[index]
         if flip and key in IMAGE_KEYS:
             # (T, H, W, ...) or (H, W, ...) for an int index: rows are the axis before W.
             row_axis = 0 if isinstance(index, (int, np.integer)) else 1
@@ -460,7 +474,7 @@ class TaskFile:
     def close(self) -> None:
         if self._handle is not None and self._pid == os.getpid():
             self._handle.close()
-        self._handle, self._pid = None, None
+        self._handle, self._pid, self._datasets = None, None, {}
 
     def __enter__(self) -> "TaskFile":
         return self
@@ -470,7 +484,7 @@ class TaskFile:
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        state["_handle"], state["_pid"] = None, None
+        state["_handle"], state["_pid"], state["_datasets"] = None, None, {}
         return state
 
     def __repr__(self) -> str:

@@ -20,6 +20,7 @@ Masks and keypoints come from the dataset's annotations or from simulator labels
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Sequence
 
 import grain
@@ -283,13 +284,27 @@ class _ProcessRows(grain.MapDataset):
         return f"_ProcessRows(b={self._b}, B={self._B}, p={self._p})"
 
 
+def auto_workers(cpus: int | None = None) -> int:
+    """Worker processes for `num_workers=-1`: all CPUs but 2 (the train loop, Grain's
+    reader threads), 1 to 16. Session 29 measured sim_small on a 16-core H100 host: 12
+    workers fed 2.4-2.9x the samples/s of 4 (BENCHMARKS.md)."""
+    cpus = (os.cpu_count() or 1) if cpus is None else cpus
+    return max(1, min(16, cpus - 2))
+
+
 def make_dataset(loader: FrameLoader, index: np.ndarray, *, global_batch: int, seed: int,
                  process_index: int = 0, process_count: int = 1, shuffle: bool = True,
                  read_threads: int = 2, prefetch: int = 4,
                  num_workers: int = 0) -> grain.IterDataset:
-    """An endless IterDataset of this process's `(B / P, ...)` numpy batches."""
+    """An endless IterDataset of this process's `(B / P, ...)` numpy batches.
+
+    num_workers: Grain worker processes; 0 loads in this process's threads only; -1 picks
+    `auto_workers()`."""
     if len(index) == 0:
         raise ValueError("dataset has no frames")
+    if num_workers < -1:
+        raise ValueError(f"num_workers must be >= -1 (-1: auto); got {num_workers}")
+    num_workers = auto_workers() if num_workers == -1 else num_workers
     ds = grain.MapDataset.source(index)
     if shuffle:
         ds = ds.shuffle(seed=seed)

@@ -100,8 +100,9 @@ def crop_and_resize(image, box: Box, out_hw: Sequence[int], method: str = "bilin
         wy = (ys - np.floor(ys)).astype(np.float32)[:, None, None]
         wx = (xs - np.floor(xs)).astype(np.float32)[None, :, None]
         top, bottom = xp.take(f, y0, axis=-3), xp.take(f, y1, axis=-3)
-        lerp_x = lambda r: xp.take(r, x0, axis=-2) + (xp.take(r, x1, axis=-2)
-                                                        - xp.take(r, x0, axis=-2)) * wx
+        def lerp_x(r):
+            left = xp.take(r, x0, axis=-2)
+            return left + (xp.take(r, x1, axis=-2) - left) * wx
         top, bottom = lerp_x(top), lerp_x(bottom)
         out = xp.where(ok, top + (bottom - top) * wy, xp.float32(0))
     return out[..., 0] if labels else out

@@ -327,7 +327,7 @@ class _Data:
     stats: actions_lib.NormStats | None
 
 
-def _prepare_data(config, workdir: str) -> _Data:
+def prepare_data(config, workdir: str) -> _Data:
     """Task files, tokenizer and norm stats (the workdir's, or made and saved there); fills
     the config's data-derived sentinels (`tokenizer.max_len`, `model.vocab_size`)."""
     files = pipeline.open_task_files(list(config.data.paths), config.data.flip_vertical)
@@ -388,7 +388,7 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
     check_config(config)
     tc = config.train
     os.makedirs(workdir, exist_ok=True)
-    data = _prepare_data(config, workdir)
+    data = prepare_data(config, workdir)
     stage = {"vla": lambda: _vla_stage(config, data.tokenizer, data.stats),
              "objects": lambda: _objects_stage(config),
              "gripper": lambda: _gripper_stage(config)}[config.stage]()
