@@ -1,29 +1,35 @@
 #!/usr/bin/env bash
-# First GPU call of a session: what the GPU issues still lack, in priority order, each stage
-# under its own wall-clock cap so one slow stage cannot eat the rest. Session 28 measured the
-# first headline of each (BENCHMARKS.md); left: #8's torch peer, our 7B patches vs oat at equal
-# batch on the same card, per-layer 7B latency; #4's 64 / 224 px rows. Caps come from that
-# session's cold-machine times (empty compilation cache) and sum to 570 s.
-# bench/gpu_perf.sh, bench/gpu_sim.sh and bench/gpu_claims.sh hold the fuller grids.
+# What issue #8 still lacks after session 29, each stage under its own wall-clock cap so one
+# slow stage cannot eat the rest (caps from session 29's cold-machine times). Session 29
+# measured on an H200: 7B LoRA at batch 16 with cuDNN attention (oat 106.1, patches 43.7
+# samples/s), the torch peer (28.5-33.1 samples/s, 201 ms per action) and per-layer batch-1
+# latency (oat 40.1 ms). Left: the oat batches that fit beyond 16 with cuDNN, all of it on an
+# H100 (the issue's card: rerun the peer there too), where the oat step's time goes (frozen
+# ViTs), and latency against batch (the paper's appendix figure).
 #
-#   bash bench/gpu_all.sh            # results (logs + JSON lines) in $OUT
-#   STAGES="peer latency" bash bench/gpu_all.sh     # only these stages
+# A session's plan (chain the calls: a machine is released after 30 s idle):
+#   1, 2: STAGES=claims bash bench/gpu_claims.sh 540   # issue #9, the second call resumes
+#   3:    STAGES="train7b peer frozen_vit" bash bench/gpu_all.sh
+#   4:    STAGES=latency bash bench/gpu_all.sh
+# bench/gpu_perf.sh and bench/gpu_sim.sh hold the fuller grids.
 set -u
 source "$(dirname "$0")/gpu_stage.sh"
 # Unlimited grid budget, one process (--isolate=false): the stage cap is the budget, and a
 # killed stage frees the card (rows are written per batch as they finish).
 TT="python bench/train_throughput.py --isolate=false --time_budget_s=0 --parallel_compile=6 --cache_dir=/tmp/oat_jax_xla_cache"
-# cuDNN attention first (the ViT now pads to a multiple of 8); on a refusal the group
-# recompiles with XLA attention, hence the cap.
-stage train7b 200 $TT --sizes=7b --tokenizers=oat,patches --modes=lora --batches=16 \
+# Ascending batches per tokenizer, stopping at the first that does not fit (patches: 16 on
+# an H200; oat: 64 fitted with XLA attention on an H200).
+stage train7b 240 $TT --sizes=7b --tokenizers=oat,patches --modes=lora --batches=16,32,64 \
   --out="$OUT/train.jsonl"
 stage peer 130 python bench/peer_torch.py --preset=h100 --out="$OUT/peer.jsonl"
-# Per-layer policy (the default): ~60 s of compile per (tokenizer, batch) on a 7B.
-stage latency 160 python bench/latency.py --tokenizers=oat,patches --batches=1 --iters=10 \
+# The oat step with the ViTs and projector frozen (forward only) against LoRA on them.
+FV="$TT --sizes=7b --tokenizers=oat --modes=lora --batches=32 --out=$OUT/train.jsonl"
+stage frozen_vit 200 bash -c "$FV --lora_vision=false"
+# Per-layer policy (the default): ~45-60 s of compile per (tokenizer, batch) on a 7B.
+stage latency 420 python bench/latency.py --tokenizers=oat,patches --batches=1,8,64 --iters=10 \
   --out="$OUT/latency.jsonl"
-stage sim 80 python bench/sim_throughput.py --batch=1024 --resolution=64,224 --steps=20 --repeats=2
 grep -h '"status": "ok"' "$OUT/train.jsonl" 2>/dev/null | python -c "
 import json,sys
 for l in sys.stdin:
-  r=json.loads(l); print(r['size'],r['tokenizer'],r['mode'],r['batch'],round(r['samples_per_s'],1),'samples/s', 'MFU %.1f%%'%(100*(r['mfu'] or 0)))"
-grep -h "ms\|steps/s\|samples/s\|env_steps" "$OUT/stages.log" | grep -v cuda_timer | tail -n 30
+  r=json.loads(l); print(r['size'],r['tokenizer'],r['mode'],r['batch'],r['attention'],'lora_vision',r['lora_vision'],round(r['samples_per_s'],1),'samples/s', 'MFU %.1f%%'%(100*(r['mfu'] or 0)))"
+grep -h "ms\|samples/s" "$OUT/stages.log" | grep -v cuda_timer | tail -n 30

@@ -6,14 +6,19 @@
 # the GPU image has no imageio-ffmpeg. The helper caps cover ~45 s of process start and
 # compile and ~35 steps/s (session 29, H200: their input pipeline, not the GPU, sets it).
 #
-#   bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
+# Session 29 (H100): dataset 81 s; per run ~45 s of start + compile, then training (oat
+# 870, patches 1,519 samples/s at batch 64 with the old loader), evals ~80 s of compile +
+# ~11 s per checkpoint. At 6000 steps the two runs need two chained calls of
+# `STAGES=claims bash bench/gpu_claims.sh 540`: the second resumes the first.
+#
+#   [STEPS=6000 EVERY=2000] bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
 set -u
 source "$(dirname "$0")/gpu_stage.sh"
-CLAIMS_S=${1:-360}; HSTEPS=${2:-1500}
+CLAIMS_S=${1:-360}; HSTEPS=${2:-1500}; STEPS=${STEPS:-6000}; EVERY=${EVERY:-2000}
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 DATA="('data/sim20',)"
 stage claims $((CLAIMS_S + 15)) python experiments/sim_claims.py --config=configs/sim_small.py \
-  --variants=patches,oat --seeds=0 --steps=1500 --eval_every=750 --episodes_per_task=5 \
+  --variants=oat,patches --seeds=0 --steps="$STEPS" --eval_every="$EVERY" --episodes_per_task=5 \
   --suites=spatial,object,goal,long --eval_batch_size=200 --out=runs/claims \
   --time_budget_s="$CLAIMS_S" --set "data.paths=$DATA" --set data.generate.demos_per_task=20 \
   --set data.generate.batch_size=400 --set data.generate.videos=False
