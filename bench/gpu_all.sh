@@ -19,8 +19,9 @@ source "$(dirname "$0")/gpu_stage.sh"
 TT="python bench/train_throughput.py --isolate=false --time_budget_s=0 --parallel_compile=6 --cache_dir=/tmp/oat_jax_xla_cache"
 # Ascending batches per tokenizer, stopping at the first that does not fit (patches: 16 on
 # an H200; oat: 64 fitted with XLA attention on an H200).
-stage train7b 240 $TT --sizes=7b --tokenizers=oat,patches --modes=lora --batches=16,32,64 \
-  --out="$OUT/train.jsonl"
+# --profile_steps: each row also says where the device time went (bench/trace_summary.py).
+stage train7b 260 $TT --sizes=7b --tokenizers=oat,patches --modes=lora --batches=16,32,64 \
+  --profile_steps=2 --out="$OUT/train.jsonl"
 stage peer 130 python bench/peer_torch.py --preset=h100 --out="$OUT/peer.jsonl"
 # The oat step with the ViTs and projector frozen (forward only) against LoRA on them.
 FV="$TT --sizes=7b --tokenizers=oat --modes=lora --batches=32 --out=$OUT/train.jsonl"

@@ -54,6 +54,8 @@ import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import trace_summary  # noqa: E402  (bench/trace_summary.py)
 from oat_jax import fileio  # noqa: E402
 from oat_jax import text as text_lib  # noqa: E402
 from oat_jax.models import vla as vla_lib  # noqa: E402
@@ -476,8 +478,11 @@ def _run_group(g: Group, opts, deadline, attn, note: str = "") -> list[dict]:
             emit(b, status=f"OOM (plan {plan / 2**30:.1f} > free {free / 2**30:.1f} GB)",
                  **extra)
             break
+        profile = None
         try:
             state, last_step_s, loss = _time_steps(compiled[b], state, batch, opts)
+            if opts.profile_steps:
+                state, profile = _profile(compiled[b], state, batch, opts, f"{g.key()}_b{b}")
         except Exception as e:  # noqa: BLE001
             if not is_oom(e):
                 raise
@@ -487,7 +492,7 @@ def _run_group(g: Group, opts, deadline, attn, note: str = "") -> list[dict]:
             del batch
         sps = b / last_step_s
         mem = device_memory()
-        emit(b, status="ok", step_ms=1e3 * last_step_s, samples_per_s=sps,
+        emit(b, status="ok", profile=profile, step_ms=1e3 * last_step_s, samples_per_s=sps,
              tokens_per_s=sps * (g.text_len + su.num_visual),
              tflops_per_s=su.flops_per_sample * sps / 1e12,
              mfu=su.flops_per_sample * sps / (peak * n_dev) if peak else None,
@@ -495,6 +500,28 @@ def _run_group(g: Group, opts, deadline, attn, note: str = "") -> list[dict]:
              loss=loss, **extra)
     print(f"[{g.key()}] done in {time.perf_counter() - t_group:.1f}s", flush=True)
     return rows
+
+
+def _profile(compiled, state, batch, opts, tag: str) -> tuple[Any, dict]:
+    """Traces `profile_steps` more steps into `profile_dir/<tag>`; prints where the device
+    time went and returns (state, `trace_summary.summarize` of the trace, top 15)."""
+    out = os.path.join(opts.profile_dir, "".join(c if c.isalnum() or c in "._-" else "_"
+                                                 for c in tag))
+    with jax.profiler.trace(out, create_perfetto_trace=True):
+        for _ in range(opts.profile_steps):
+            state, m = compiled(state, batch)
+        jax.block_until_ready((state, m))
+    device = "/device:GPU" if jax.devices()[0].platform == "gpu" else "/host:CPU"
+    try:  # the timing stands whatever the trace holds
+        s = trace_summary.summarize(trace_summary.load_events(trace_summary.find_trace(out)),
+                                    device, top=15)
+    except (OSError, ValueError, KeyError) as e:
+        print(f"[{tag}] no profile summary: {_error_status(e)}", flush=True)
+        return state, {"error": _error_status(e)}
+    s["steps"] = opts.profile_steps
+    print(f"[{tag}] profile of {opts.profile_steps} steps ({out}):\n"
+          f"{trace_summary.table(s, opts.profile_steps)}", flush=True)
+    return state, s
 
 
 def _time_steps(compiled, state, batch, opts):
@@ -587,7 +614,8 @@ def _run_isolated(g: Group, opts, deadline) -> list[dict]:
         str(opts.iters), "--window", str(opts.window), "--parallel_compile",
         str(opts.parallel_compile), "--peak_tflops", str(opts.peak_tflops or 0),
         "--cache_dir", opts.cache_dir or "", "--xla_flags", opts.xla_flags or "",
-        "--fast_compile", str(opts.fast_compile)]
+        "--fast_compile", str(opts.fast_compile), "--profile_steps", str(opts.profile_steps),
+        "--profile_dir", opts.profile_dir]
     if deadline is not None:
         cmd += ["--_deadline", str(deadline)]
     timeout = None if deadline is None else max(1.0, deadline - time.time() + 5.0)
@@ -709,13 +737,18 @@ def parse_args(argv=None) -> argparse.Namespace:
                    type=_flag,
                    help="XLA backend optimisation level 0: quicker compiles, slower steps "
                         "(smoke tests only)")
+    p.add_argument("--profile_steps", type=int, default=None,
+                   help="trace this many more steps per batch (jax.profiler); the row's "
+                        "'profile' says where the device time went (bench/trace_summary.py)")
+    p.add_argument("--profile_dir", default=None, help="traces go here (/tmp/oat_jax_trace)")
     p.add_argument("--out", default="", help="JSON lines of all rows")
     p.add_argument("--_group", default="", help=argparse.SUPPRESS)
     p.add_argument("--_deadline", type=float, default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     fill = PRESET_FLAGS.get(a.preset or "", {})
     defaults = dict(warmup=2, iters=5, window=2, time_budget_s=0.0, isolate=False,
-                    parallel_compile=1, cache_dir="", fast_compile=False)
+                    parallel_compile=1, cache_dir="", fast_compile=False, profile_steps=0,
+                    profile_dir="/tmp/oat_jax_trace")
     for k, v in {**defaults, **fill}.items():
         if getattr(a, k) is None:
             setattr(a, k, v)

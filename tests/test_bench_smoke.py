@@ -32,6 +32,7 @@ def _load(name):
 
 
 tt = _load("train_throughput")
+ts = _load("trace_summary")
 peer = _load("peer_torch")
 
 
@@ -83,7 +84,8 @@ def hand_flops(tokenizer: str, lora: bool, vocab: int, text_len: int, rank: int 
 @pytest.fixture(scope="module")
 def train_rows(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "rows.jsonl"
-    rows = tt.main(["--preset=cpu-smoke", f"--out={out}", "--peak_tflops=1"])
+    rows = tt.main(["--preset=cpu-smoke", f"--out={out}", "--peak_tflops=1",
+                    "--profile_steps=1", f"--profile_dir={out.parent / 'trace'}"])
     return rows, out
 
 
@@ -99,6 +101,10 @@ def test_train_throughput_rows_and_table(train_rows):
         assert r["tokens_per_s"] == pytest.approx(r["samples_per_s"] * r["seq_len"])
         assert r["mfu"] == pytest.approx(r["flops_per_sample"] * r["samples_per_s"] / 1e12)
         assert math.isfinite(r["loss"]) and r["loss"] > 0
+        prof = r["profile"]  # one traced step on the host's trace lines
+        assert prof["steps"] == 1 and prof["processes"] == ["/host:CPU"]
+        assert 0 < prof["busy_us"] and sum(prof["kinds"].values()) == pytest.approx(
+            prof["busy_us"])
     table = tt.table(rows)
     lines = table.splitlines()
     assert len(lines) == 2 + len(rows) and lines[0].startswith("| size |")
@@ -252,3 +258,38 @@ def test_loader_throughput_runs_the_train_loader(tmp_path):
     assert row["masks"] == "oracle" and row["image_size"] == 64
     assert row["us_per_sample"] > 0 and set(row["pipeline"]) == {"0"}
     assert row["pipeline"]["0"] > 0
+
+
+def test_trace_summary_hand_built_trace(tmp_path):
+    """Two GPU streams and a host thread; the host's and XLA Ops' events are not counted."""
+    ev = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+          {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/host:CPU"}},
+          {"ph": "M", "name": "thread_name", "pid": 1, "tid": 7, "args": {"name": "Stream #7"}},
+          {"ph": "M", "name": "thread_name", "pid": 1, "tid": 8, "args": {"name": "Stream #8"}},
+          {"ph": "M", "name": "thread_name", "pid": 1, "tid": 9, "args": {"name": "XLA Ops"}}]
+    x = lambda pid, tid, name, ts_, dur: {"ph": "X", "pid": pid, "tid": tid, "name": name,
+                                          "ts": ts_, "dur": dur}
+    ev += [x(1, 7, "sm90_xmma_gemm_bf16", 0, 30), x(1, 7, "sm90_xmma_gemm_bf16", 50, 30),
+           x(1, 8, "cudnn_flash_fprop", 10, 20), x(1, 7, "loop_add_fusion", 90, 10),
+           x(1, 8, "memcpy_DtoD", 100, 5), x(1, 7, "mystery_kernel", 110, 10),
+           x(1, 9, "fusion.3", 0, 500), x(2, 3, "PjitFunction", 0, 999)]
+    s = ts.summarize(ev, top=3)
+    assert s["processes"] == ["/device:GPU:0"]
+    assert s["busy_us"] == 30 + 30 + 20 + 10 + 5 + 10 and s["span_us"] == 120 - 0
+    assert s["kinds"] == {"matmul": 60, "attention": 20, "fusion": 10, "other": 10, "copy": 5}
+    assert [(t["name"], t["us"], t["count"]) for t in s["top"]] == [
+        ("sm90_xmma_gemm_bf16", 60, 2), ("cudnn_flash_fprop", 20, 1), ("loop_add_fusion", 10, 1)]
+    assert s["top"][0]["frac"] == pytest.approx(60 / 105)
+    lines = ts.table(s, steps=2).splitlines()
+    assert "busy 0.05 ms per step of a 0.06 ms span (88 % busy)" in lines[0]
+    assert "| matmul | 0.03 | 57.1 % |" in lines
+    import gzip
+    path = tmp_path / "plugins" / "profile" / "run1" / "perfetto_trace.json.gz"
+    path.parent.mkdir(parents=True)
+    with gzip.open(path, "wt") as f:
+        json.dump({"traceEvents": ev}, f)
+    assert ts.summarize(ts.load_events(ts.find_trace(str(tmp_path))))["busy_us"] == 105
+    with pytest.raises(ValueError, match="no process named '/device:TPU'"):
+        ts.summarize(ev, device="/device:TPU")
+    with pytest.raises(FileNotFoundError, match="no perfetto_trace"):
+        ts.find_trace(str(tmp_path / "plugins" / "nothing"))
