@@ -28,7 +28,7 @@ FV="$TT --sizes=7b --tokenizers=oat --modes=lora --batches=32 --out=$OUT/train.j
 stage frozen_vit 200 bash -c "$FV --lora_vision=false"
 # Per-layer policy (the default): ~45-60 s of compile per (tokenizer, batch) on a 7B.
 stage latency 420 python bench/latency.py --tokenizers=oat,patches --batches=1,8,64 --iters=10 \
-  --out="$OUT/latency.jsonl"
+  --out="$OUT/latency.jsonl" --plot="$OUT/latency_vs_batch.png"
 grep -h '"status": "ok"' "$OUT/train.jsonl" 2>/dev/null | python -c "
 import json,sys
 for l in sys.stdin:

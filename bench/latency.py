@@ -108,7 +108,36 @@ def bench_one(name: str, cfg: vla_lib.VLAConfig, tok: text.Tokenizer, batches, i
     return rows
 
 
-def main():
+def plot(rows: list[dict], path: str, title: str = "") -> None:
+    """The paper's appendix figure: ms per call and actions/s against batch, per tokenizer,
+    with each one's memory floor dashed."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (ax_ms, ax_rate) = plt.subplots(1, 2, figsize=(10, 4))
+    for i, name in enumerate(dict.fromkeys(r["tokenizer"] for r in rows)):
+        rs = sorted((r for r in rows if r["tokenizer"] == name), key=lambda r: r["batch"])
+        b = [r["batch"] for r in rs]
+        color = f"C{i}"
+        label = f"{name} ({rs[0]['visual_tokens']} visual tokens)"
+        ax_ms.plot(b, [r["ms"] for r in rs], "o-", color=color, label=label)
+        ax_ms.axhline(rs[0]["floor_ms"], color=color, ls="--", lw=0.8)
+        ax_rate.plot(b, [r["actions_per_s"] for r in rs], "o-", color=color, label=label)
+    batches = sorted({r["batch"] for r in rows})
+    for ax, ylabel in ((ax_ms, "ms per call (dashed: memory floor)"), (ax_rate, "actions / s")):
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(batches, [str(b) for b in batches])
+        ax.set_xlabel("batch")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    ax_ms.legend(fontsize=8)
+    fig.suptitle(title or "action latency vs batch")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser()
     p.add_argument("--llm", default="llama2-7b")
     p.add_argument("--vision", default="dinosiglip")
@@ -120,7 +149,8 @@ def main():
                    help="run the stacked (lax.scan) layout: 2.3x slower per action on an "
                         "H100, 5x faster to compile")
     p.add_argument("--out", default="")
-    a = p.parse_args()
+    p.add_argument("--plot", default="", help="PNG of ms and actions/s against batch")
+    a = p.parse_args(argv)
     print("devices:", jax.devices(), flush=True)
     tok = text.Tokenizer.train_local(["pick up the red cube and place it in the tray"])
     bw = copy_bandwidth() if jax.default_backend() == "gpu" else 20e9
@@ -141,6 +171,10 @@ def main():
     if a.out:
         with open(a.out, "w") as f:
             json.dump(rows, f, indent=1)
+    if a.plot:
+        layout = "stacked" if a.scan_layers else "per-layer"
+        plot(rows, a.plot, f"{a.llm} + {a.vision}, {layout}, {jax.devices()[0].device_kind}")
+    return rows
 
 
 if __name__ == "__main__":

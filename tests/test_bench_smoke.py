@@ -293,3 +293,35 @@ def test_trace_summary_hand_built_trace(tmp_path):
         ts.summarize(ev, device="/device:TPU")
     with pytest.raises(FileNotFoundError, match="no perfetto_trace"):
         ts.find_trace(str(tmp_path / "plugins" / "nothing"))
+
+
+def test_latency_tiny_rows_floor_and_plot(tmp_path):
+    """bench/latency.py at tiny size on CPU: a row per (tokenizer, batch), the memory floor
+    from the bf16 weight bytes (ViT + projector + visual tokenizer once, the LLM 7 times)
+    over the CPU's assumed 20 GB/s, and the PNG."""
+    import imageio.v2 as imageio
+    from flax import nnx
+    from oat_jax import text as text_lib
+    from oat_jax.models import vla as vla_lib
+    lat = _load("latency")
+    rows = lat.main(["--llm=llama-tiny-test", "--vision=vit-tiny-test", "--image_size=64",
+                     "--tokenizers=oat", "--batches=1,2", "--iters=2",
+                     f"--out={tmp_path / 'l.json'}", f"--plot={tmp_path / 'l.png'}"])
+    assert json.load(open(tmp_path / "l.json")) == rows
+    assert [(r["tokenizer"], r["batch"]) for r in rows] == [("oat", 1), ("oat", 2)]
+    tok = text_lib.Tokenizer.train_local(["pick up the red cube and place it in the tray"])
+    for r in rows:
+        cfg = vla_lib.VLAConfig(vision="vit-tiny-test", image_size=64, llm="llama-tiny-test",
+                                vocab_size=max(256, tok.padded_vocab_size),
+                                visual_tokenizer=r["tokenizer"], dtype="bfloat16",
+                                param_dtype="bfloat16")
+        flat = nnx.to_flat_state(nnx.state(nnx.eval_shape(lambda: vla_lib.build_vla(cfg))))
+        nbytes = {}
+        for path, v in flat:
+            nbytes[str(path[0])] = nbytes.get(str(path[0]), 0) + 2 * math.prod(v.shape)
+        want = (sum(nbytes.values()) - nbytes["llm"] + 7 * nbytes["llm"]) / 20e9
+        assert r["floor_ms"] == pytest.approx(1e3 * want, rel=1e-9)
+        assert r["ms"] > 0 and r["actions_per_s"] == pytest.approx(r["batch"] / r["ms"] * 1e3)
+        assert r["visual_tokens"] == 7 + 9
+    png = imageio.imread(tmp_path / "l.png")
+    assert png.shape[0] > 200 and png.shape[1] > 600
