@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# One GPU call for issues #9 and #5: sim_small patches vs oat through experiments/sim_claims.py
+# GPU calls for issue #9: sim_small patches vs oat through experiments/sim_claims.py
 # (shared four-suite dataset generated first), then short object-model / gripper-detector
-# runs on the same dataset scored on held-out episodes by oat_jax.annotator_eval. Every
+# runs on the same dataset scored on held-out episodes by oat_jax.annotator_eval, and oat
+# trained and evaluated on those helpers' outputs (stages annotate, learned). Every
 # stage has its own cap; small files come back as one tarball ($OUT/claims.tgz). No mp4s:
 # the GPU image has no imageio-ffmpeg. The helper caps cover ~45 s of process start and
 # compile and ~35 steps/s (session 29, H200: their input pipeline, not the GPU, sets it).
@@ -9,7 +10,10 @@
 # Session 29 (H100): dataset 81 s; per run ~45 s of start + compile, then training (oat
 # 870, patches 1,519 samples/s at batch 64 with the old loader), evals ~80 s of compile +
 # ~11 s per checkpoint. At 6000 steps the two runs need two chained calls of
-# `STAGES=claims bash bench/gpu_claims.sh 540`: the second resumes the first.
+# `STAGES=claims bash bench/gpu_claims.sh 540`: the second resumes the first. On the same
+# warm machine (they need the first call's dataset), a third call,
+# `STAGES="objects gripper heldout annot annotate" bash bench/gpu_claims.sh` (caps 470 s),
+# and a fourth, `STAGES=learned bash bench/gpu_claims.sh`, give the full pipeline.
 #
 #   [STEPS=6000 EVERY=2000] bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
 set -u
@@ -31,7 +35,20 @@ stage heldout 40 python -m oat_jax.sim.generate --suites=spatial,object,goal,lon
   --demos_per_task=1 --resolution=128 --out=data/heldout128 --seed=7 --batch_size=400 --videos=0
 stage annot 40 python -m oat_jax.annotator_eval --objects=runs/objects --gripper=runs/gripper \
   --data=data/heldout128 --out=runs/annotator_eval --episodes_per_task=1
+# The paper's full pipeline: oat on the helpers' masks and keypoints instead of the
+# simulator's labels (a copy of the dataset annotated by oat_jax.annotate on sim_small's
+# 8x8 grid), evaluated with both helpers inside the control loop. Its own --out, so the
+# oracle experiment's record stays as it is.
+stage annotate 120 bash -c "rm -rf data/sim20_learned && cp -r data/sim20 data/sim20_learned \
+  && python -m oat_jax.annotate --objects=runs/objects --gripper=runs/gripper \
+  --data=data/sim20_learned --grid=8"
+stage learned 420 python experiments/sim_claims.py --config=configs/sim_small.py \
+  --variants=oat --seeds=0 --steps="$STEPS" --eval_every="$EVERY" --episodes_per_task=5 \
+  --suites=spatial,object,goal,long --eval_batch_size=200 --out=runs/claims_learned \
+  --time_budget_s=400 --set "data.paths=('data/sim20_learned',)" --set data.masks=dataset \
+  --set data.keypoints=dataset --set data.generate.enabled=False \
+  --annotator_objects=runs/objects --annotator_gripper=runs/gripper
 tar czf "$OUT/claims.tgz" --exclude=checkpoints --exclude=tb --exclude=xla_cache \
-  runs/claims runs/annotator_eval runs/objects/metrics.jsonl runs/gripper/metrics.jsonl \
-  data/sim20/dataset_info.json 2>/dev/null
+  runs/claims runs/claims_learned runs/annotator_eval runs/objects/metrics.jsonl \
+  runs/gripper/metrics.jsonl data/sim20/dataset_info.json 2>/dev/null
 ls -la "$OUT"; tail -n 30 "$OUT/stages.log"
