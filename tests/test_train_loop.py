@@ -35,7 +35,7 @@ def run(tmp_path_factory):
 
 def _per_step(workdir):
     """Every metric of every step, except the timings."""
-    timing = ("steps_per_s", "samples_per_s", "tokens_per_s")
+    timing = ("steps_per_s", "samples_per_s", "tokens_per_s", "input_wait_frac")
     rows = metrics_lib.read_jsonl(os.path.join(workdir, metrics_lib.JSONL))
     return {r["step"]: {k: v for k, v in r.items() if k not in timing}
             for r in rows if "loss" in r}
@@ -55,6 +55,7 @@ def test_tiny_vla_learns_and_leaves_a_usable_workdir(run):
     for key in ("grad_norm", "lr", "l1_unnorm", "steps_per_s", "samples_per_s", "tokens_per_s"):
         assert np.isfinite(steps[STEPS][key]), key
     assert "mfu" not in steps[STEPS]              # CPU: no known peak, no made-up MFU
+    assert all(0.0 <= steps[s]["input_wait_frac"] <= 1.0 for s in steps)
     info = rows[0]
     assert info["compile_s"] > 0 and info["flops_per_step"] > 0
     # The workdir holds what eval needs.
@@ -244,3 +245,28 @@ def test_extending_a_decaying_schedule_warns(tmp_path, caplog):
         loop.train(tl.tiny_config(data, steps=6, ckpt_every=6, schedule="cosine"), wd)
     assert "resuming a cosine schedule with train.steps=6 (the checkpoint's run had 4)" in caplog.text
     assert ckpt_lib.Checkpointer(wd).latest_step() == 6
+
+
+def test_an_input_bound_run_says_so(tmp_path, caplog, monkeypatch):
+    """A loader far slower than the step: the host waits for batches most of each interval,
+    `input_wait_frac` says so, and the log warns once."""
+    import time
+    from oat_jax.data import pipeline
+    slow = pipeline.FrameLoader.random_map
+
+    def random_map(self, element, rng):
+        time.sleep(0.02)  # x 8 samples: ~0.16 s a batch against a few ms a step
+        return slow(self, element, rng)
+
+    monkeypatch.setattr(pipeline.FrameLoader, "random_map", random_map)
+    data = tl.write_dataset(str(tmp_path / "data"), n_tasks=1)
+    wd = str(tmp_path / "run")
+    config = tl.tiny_config(data, steps=10, ckpt_every=10)
+    config.data.prefetch = 1  # no batches stored up while the step compiles
+    with caplog.at_level(logging.WARNING):
+        loop.train(config, wd)
+    rows = [r for r in metrics_lib.read_jsonl(os.path.join(wd, metrics_lib.JSONL)) if "loss" in r]
+    late = [r["input_wait_frac"] for r in rows if r["step"] >= 6]
+    assert len(late) == 5 and min(late) > 0.5, late
+    assert caplog.text.count("input-bound:") == 1
+    assert "data.num_workers=0, read_threads=1" in caplog.text

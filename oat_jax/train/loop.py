@@ -49,6 +49,9 @@ from oat_jax.train import step as step_lib
 STAGES = ("vla", "objects", "gripper")
 CONFIG_FILE = "config.json"
 TOKENIZER_FILE = "tokenizer.model"
+# A log interval whose wall time went more than this share to waiting for batches gets one
+# warning (metric `input_wait_frac`): sim_small on an H100 with 4 loader workers waited ~2/3.
+INPUT_BOUND = 0.5
 
 
 # ----------------------------------------------------------------------------- stages
@@ -454,26 +457,42 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
     pending: list = []
     last: dict[str, float] = {}
     t_last, n_since, step = time.perf_counter(), 0, start
+    waited, warned = 0.0, False  # host seconds spent waiting for the input this interval
     try:
         while step < tc.steps:
             if batch is None:
+                t_wait = time.perf_counter()
                 batch = mesh_lib.global_batch(next(data_iter), bsharding)
+                waited += time.perf_counter() - t_wait
             state, m = compiled(state, batch)
             batch, step, n_since = None, step + 1, n_since + 1
             pending.append(m)
             if step % tc.log_every == 0 or step == tc.steps:
                 host = jax.device_get(pending)  # the one host sync of the interval
-                sps = n_since / (time.perf_counter() - t_last)
+                wall = time.perf_counter() - t_last
+                sps = n_since / wall
                 last = metrics_lib.mean_metrics(host)
+                # Steps are dispatched asynchronously, so the host waits either for the
+                # device or for the next batch: a large share of the latter means the input
+                # pipeline, not the model, sets samples/s.
                 last.update(steps_per_s=sps, samples_per_s=sps * tc.batch_size,
-                            tokens_per_s=sps * tc.batch_size * stage.tokens_per_sample)
+                            tokens_per_s=sps * tc.batch_size * stage.tokens_per_sample,
+                            input_wait_frac=min(1.0, waited / wall))
+                if last["input_wait_frac"] > INPUT_BOUND and step > tc.log_every and not warned:
+                    warned = True
+                    logging.warning(
+                        "input-bound: %.0f%% of the last %d steps' wall time went to waiting "
+                        "for batches (data.num_workers=%d, read_threads=%d); more workers or "
+                        "a cheaper loader would raise samples/s (bench/loader_throughput.py)",
+                        100 * last["input_wait_frac"], n_since, config.data.num_workers,
+                        config.data.read_threads)
                 if peak:
                     last["mfu"] = flops_per_step * sps / (peak * jax.device_count())
                 if not np.isfinite(last["loss"]):
                     raise FloatingPointError(f"loss is {last['loss']} at step {step}")
                 writer.write(step, last)
                 writer.advance(n_since, {"loss": last["loss"]})
-                pending, t_last, n_since = [], time.perf_counter(), 0
+                pending, t_last, n_since, waited = [], time.perf_counter(), 0, 0.0
             if step % tc.ckpt_every == 0 or step == tc.steps:
                 ckpt.save(step, state, data_iter=data_iter, **ckpt_kw)
     finally:

@@ -120,7 +120,8 @@ class MetricWriter:
 
 def plot_curves(jsonl_path: str, png_path: str,
                 keys: Iterable[str] = ("loss", "action_accuracy", "l1_unnorm", "grad_norm",
-                                       "lr", "samples_per_s", "mfu")) -> str | None:
+                                       "lr", "samples_per_s", "mfu", "input_wait_frac")
+                ) -> str | None:
     """One panel per metric present in the file, against step; written atomically."""
     rows = read_jsonl(jsonl_path)
     keys = [k for k in keys if any(k in r for r in rows)]
