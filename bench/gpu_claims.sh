@@ -12,7 +12,7 @@
 # ~11 s per checkpoint. At 6000 steps the two runs need two chained calls of
 # `STAGES=claims bash bench/gpu_claims.sh 540`: the second resumes the first. On the same
 # warm machine (they need the first call's dataset), a third call,
-# `STAGES="objects gripper heldout annot annotate" bash bench/gpu_claims.sh` (caps 470 s),
+# `STAGES="objects gripper heldout annot annotate" bash bench/gpu_claims.sh` (caps 510 s),
 # and a fourth, `STAGES=learned bash bench/gpu_claims.sh`, give the full pipeline.
 #
 #   [STEPS=6000 EVERY=2000] bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
@@ -31,9 +31,9 @@ H="--config.data.paths=$DATA --config.data.generate.enabled=False --config.train
   --config.train.tqdm=False"
 stage objects 150 python train.py --config=configs/objects_sim.py --workdir=runs/objects $H
 stage gripper 120 python train.py --config=configs/gripper_sim.py --workdir=runs/gripper $H
-stage heldout 40 python -m oat_jax.sim.generate --suites=spatial,object,goal,long \
+stage heldout 60 python -m oat_jax.sim.generate --suites=spatial,object,goal,long \
   --demos_per_task=1 --resolution=128 --out=data/heldout128 --seed=7 --batch_size=400 --videos=0
-stage annot 40 python -m oat_jax.annotator_eval --objects=runs/objects --gripper=runs/gripper \
+stage annot 60 python -m oat_jax.annotator_eval --objects=runs/objects --gripper=runs/gripper \
   --data=data/heldout128 --out=runs/annotator_eval --episodes_per_task=1
 # The paper's full pipeline: oat on the helpers' masks and keypoints instead of the
 # simulator's labels (a copy of the dataset annotated by oat_jax.annotate on sim_small's

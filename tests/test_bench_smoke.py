@@ -325,3 +325,23 @@ def test_latency_tiny_rows_floor_and_plot(tmp_path):
         assert r["visual_tokens"] == 7 + 9
     png = imageio.imread(tmp_path / "l.png")
     assert png.shape[0] > 200 and png.shape[1] > 600
+
+
+def test_profile_steps_and_a_profiler_that_cannot_start(tmp_path, monkeypatch):
+    """`_profile` runs its steps under the trace and summarises it; when the profiler
+    itself fails, the state is returned as it stood and the row only loses its profile."""
+    import argparse
+    import jax.numpy as jnp
+    step = jax.jit(lambda s, b: (s + b, {"loss": s.sum()}))
+    opts = argparse.Namespace(profile_dir=str(tmp_path), profile_steps=3)
+    state, prof = tt._profile(step, jnp.zeros(4), jnp.ones(4), opts, "tiny/x b2")
+    np.testing.assert_array_equal(state, 3.0)  # the three traced steps ran
+    assert prof["steps"] == 3 and prof["processes"] == ["/host:CPU"]
+    assert os.path.isdir(tmp_path / "tiny_x_b2")
+
+    def broken(*a, **k):
+        raise RuntimeError("CUPTI could not be loaded")
+    monkeypatch.setattr(jax.profiler, "trace", broken)
+    state, prof = tt._profile(step, state, jnp.ones(4), opts, "t")
+    np.testing.assert_array_equal(state, 3.0)
+    assert prof == {"error": "error: RuntimeError: CUPTI could not be loaded"}
