@@ -9,7 +9,7 @@
 #
 # A session's plan (chain the calls: a machine is released after 30 s idle):
 #   1, 2: STAGES=claims bash bench/gpu_claims.sh 540   # issue #9, the second call resumes
-#   3:    STAGES="train7b peer frozen_vit" bash bench/gpu_all.sh
+#   3:    STAGES="train7b train_sim256 peer frozen_vit" bash bench/gpu_all.sh
 #   4:    STAGES=latency bash bench/gpu_all.sh
 # bench/gpu_perf.sh and bench/gpu_sim.sh hold the fuller grids.
 set -u
@@ -22,6 +22,9 @@ TT="python bench/train_throughput.py --isolate=false --time_budget_s=0 --paralle
 # --profile_steps: each row also says where the device time went (bench/trace_summary.py).
 stage train7b 260 $TT --sizes=7b --tokenizers=oat,patches --modes=lora --batches=16,32,64 \
   --profile_steps=2 --out="$OUT/train.jsonl"
+# configs/sim_256.py's step (the #9 claims model: 256 vs 16 tokens, 4.47x fewer FLOPs for oat).
+stage train_sim256 120 $TT --sizes=sim_256 --tokenizers=oat,patches --modes=full \
+  --batches=64,256 --out="$OUT/train.jsonl"
 stage peer 130 python bench/peer_torch.py --preset=h100 --out="$OUT/peer.jsonl"
 # The oat step with the ViTs and projector frozen (forward only) against LoRA on them.
 FV="$TT --sizes=7b --tokenizers=oat --modes=lora --batches=32 --out=$OUT/train.jsonl"

@@ -1,54 +1,62 @@
 #!/usr/bin/env bash
-# GPU calls for issue #9: sim_small patches vs oat through experiments/sim_claims.py
-# (shared four-suite dataset generated first), then short object-model / gripper-detector
-# runs on the same dataset scored on held-out episodes by oat_jax.annotator_eval, and oat
-# trained and evaluated on those helpers' outputs (stages annotate, learned). Every
-# stage has its own cap; small files come back as one tarball ($OUT/claims.tgz). No mp4s:
-# the GPU image has no imageio-ffmpeg. The helper caps cover ~45 s of process start and
-# compile and ~35 steps/s (session 29, H200: their input pipeline, not the GPU, sets it).
+# GPU calls for issue #9: patches vs oat through experiments/sim_claims.py (shared four-suite
+# dataset generated first), then short object-model / gripper-detector runs on the same
+# dataset scored on held-out episodes by oat_jax.annotator_eval, and oat trained and
+# evaluated on those helpers' outputs (stages annotate, learned). Every stage has its own
+# cap; small files come back as one tarball ($OUT/claims.tgz). No mp4s: the GPU image has no
+# imageio-ffmpeg.
 #
-# Session 29 (H100): dataset 81 s; per run ~45 s of start + compile, then training (oat
-# 870, patches 1,519 samples/s at batch 64 with the old loader), evals ~80 s of compile +
-# ~11 s per checkpoint. At 6000 steps the two runs need two chained calls of
-# `STAGES=claims bash bench/gpu_claims.sh 540`: the second resumes the first. On the same
-# warm machine (they need the first call's dataset), a third call,
-# `STAGES="objects gripper heldout annot annotate" bash bench/gpu_claims.sh` (caps 510 s),
-# and a fourth, `STAGES=learned bash bench/gpu_claims.sh`, give the full pipeline.
+# CONFIG: configs/sim_256.py (default: the paper's 256 vs 16 tokens, an LLM-dominated step,
+# helpers on its 16x16 grid) or configs/sim_small.py (64 vs 16 tokens, ViT-S/16, 8x8 grid;
+# session 29's first run). Session 29 (H100, sim_small): dataset 81 s; per run ~45 s of start
+# + compile, then training (oat 870, patches 1,519 samples/s at batch 64 with the old
+# loader), evals ~80 s of compile + ~11 s per checkpoint. Two chained calls of
+# `STAGES=claims bash bench/gpu_claims.sh 540` train and evaluate both at 6000 steps (the
+# second resumes the first). On the same warm machine (they need the first call's dataset)
+# `STAGES="objects gripper heldout annot annotate" bash bench/gpu_claims.sh` (caps 510 s)
+# and then `STAGES=learned bash bench/gpu_claims.sh` give the full pipeline.
 #
-#   [STEPS=6000 EVERY=2000] bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
+#   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000] bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
 set -u
 source "$(dirname "$0")/gpu_stage.sh"
 CLAIMS_S=${1:-360}; HSTEPS=${2:-1500}; STEPS=${STEPS:-6000}; EVERY=${EVERY:-2000}
+CONFIG=${CONFIG:-configs/sim_256.py}; NAME=$(basename "$CONFIG" .py)
+case "$NAME" in  # the helpers' grid must be the VLA's (image_size / patch_size)
+  sim_256) GRID=16; OBJECTS=configs/objects_sim.py:grid16 ;;
+  sim_small) GRID=8; OBJECTS=configs/objects_sim.py ;;
+  *) echo "gpu_claims.sh: no helper grid known for $CONFIG" >&2; exit 2 ;;
+esac
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 DATA="('data/sim20',)"
-stage claims $((CLAIMS_S + 15)) python experiments/sim_claims.py --config=configs/sim_small.py \
-  --variants=oat,patches --seeds=0 --steps="$STEPS" --eval_every="$EVERY" --episodes_per_task=5 \
-  --suites=spatial,object,goal,long --eval_batch_size=200 --out=runs/claims \
-  --time_budget_s="$CLAIMS_S" --set "data.paths=$DATA" --set data.generate.demos_per_task=20 \
+EVAL="--seeds=0 --steps=$STEPS --eval_every=$EVERY --episodes_per_task=5 \
+  --suites=spatial,object,goal,long --eval_batch_size=200"
+stage claims $((CLAIMS_S + 15)) python experiments/sim_claims.py --config="$CONFIG" \
+  --variants=oat,patches $EVAL --out="runs/claims_$NAME" --time_budget_s="$CLAIMS_S" \
+  --set "data.paths=$DATA" --set data.generate.demos_per_task=20 \
   --set data.generate.batch_size=400 --set data.generate.videos=False
 H="--config.data.paths=$DATA --config.data.generate.enabled=False --config.train.steps=$HSTEPS \
   --config.train.warmup=200 --config.train.log_every=100 --config.train.ckpt_every=$HSTEPS \
   --config.train.tqdm=False"
-stage objects 150 python train.py --config=configs/objects_sim.py --workdir=runs/objects $H
+stage objects 150 python train.py --config="$OBJECTS" --workdir="runs/objects_$NAME" $H
 stage gripper 120 python train.py --config=configs/gripper_sim.py --workdir=runs/gripper $H
 stage heldout 60 python -m oat_jax.sim.generate --suites=spatial,object,goal,long \
   --demos_per_task=1 --resolution=128 --out=data/heldout128 --seed=7 --batch_size=400 --videos=0
-stage annot 60 python -m oat_jax.annotator_eval --objects=runs/objects --gripper=runs/gripper \
-  --data=data/heldout128 --out=runs/annotator_eval --episodes_per_task=1
+stage annot 60 python -m oat_jax.annotator_eval --objects="runs/objects_$NAME" \
+  --gripper=runs/gripper --data=data/heldout128 --out="runs/annotator_eval_$NAME" \
+  --episodes_per_task=1
 # The paper's full pipeline: oat on the helpers' masks and keypoints instead of the
-# simulator's labels (a copy of the dataset annotated by oat_jax.annotate on sim_small's
-# 8x8 grid), evaluated with both helpers inside the control loop. Its own --out, so the
-# oracle experiment's record stays as it is.
-stage annotate 120 bash -c "rm -rf data/sim20_learned && cp -r data/sim20 data/sim20_learned \
-  && python -m oat_jax.annotate --objects=runs/objects --gripper=runs/gripper \
-  --data=data/sim20_learned --grid=8"
-stage learned 420 python experiments/sim_claims.py --config=configs/sim_small.py \
-  --variants=oat --seeds=0 --steps="$STEPS" --eval_every="$EVERY" --episodes_per_task=5 \
-  --suites=spatial,object,goal,long --eval_batch_size=200 --out=runs/claims_learned \
-  --time_budget_s=400 --set "data.paths=('data/sim20_learned',)" --set data.masks=dataset \
+# simulator's labels (a copy of the dataset annotated by oat_jax.annotate on the VLA's
+# grid), evaluated with both helpers inside the control loop. Its own --out, so the oracle
+# experiment's record stays as it is.
+stage annotate 120 bash -c "rm -rf data/sim20_$NAME && cp -r data/sim20 data/sim20_$NAME \
+  && python -m oat_jax.annotate --objects=runs/objects_$NAME --gripper=runs/gripper \
+  --data=data/sim20_$NAME --grid=$GRID"
+stage learned 420 python experiments/sim_claims.py --config="$CONFIG" --variants=oat $EVAL \
+  --out="runs/claims_${NAME}_learned" --time_budget_s=400 \
+  --set "data.paths=('data/sim20_$NAME',)" --set data.masks=dataset \
   --set data.keypoints=dataset --set data.generate.enabled=False \
-  --annotator_objects=runs/objects --annotator_gripper=runs/gripper
+  --annotator_objects="runs/objects_$NAME" --annotator_gripper=runs/gripper
 tar czf "$OUT/claims.tgz" --exclude=checkpoints --exclude=tb --exclude=xla_cache \
-  runs/claims runs/claims_learned runs/annotator_eval runs/objects/metrics.jsonl \
+  runs/claims_* runs/annotator_eval_* runs/objects_*/metrics.jsonl \
   runs/gripper/metrics.jsonl data/sim20/dataset_info.json 2>/dev/null
 ls -la "$OUT"; tail -n 30 "$OUT/stages.log"

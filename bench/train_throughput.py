@@ -89,7 +89,9 @@ class Size:
 SIZES: dict[str, Size] = {
     "tiny": Size("vit-tiny-test", 64, "llama-tiny-test", "local", 20.0, 5.0),
     "tiny-fused": Size("dinosiglip-tiny-test", 56, "llama-tiny-test", "local", 30.0, 5.0),
-    "sim_small": Size("vit-s16", 224, "llama-small", "local", 25.0, 15.0),
+    # configs/sim_small.py's 128 px (session 28's rows of this size were at 224 px).
+    "sim_small": Size("vit-s16", 128, "llama-small", "local", 25.0, 15.0),
+    "sim_256": Size("vit-ti8", 128, "llama-base", "local", 30.0, 15.0),  # configs/sim_256.py
     "1b": Size("siglip", 224, "llama-1b", "llm", 60.0, 25.0),
     "7b": Size("dinosiglip", 224, "llama2-7b", "llm", 120.0, 45.0),
 }

@@ -126,7 +126,8 @@ def test_configs_build_and_variants():
                       ("openvla_7b", "lora"), ("oat_7b", ""), ("oat_7b", "lora,grid5"),
                       ("objects_sim", ""), ("gripper_sim", ""), ("gripper_sim", "pixels224"),
                       ("objects_sim", "grid16"), ("sim_cpu", ""), ("sim_cpu", "patches"),
-                      ("objects_sim", "cpu64"), ("gripper_sim", "cpu64")]:
+                      ("objects_sim", "cpu64"), ("gripper_sim", "cpu64"), ("sim_256", ""),
+                      ("sim_256", "patches")]:
         c = tl.load_config(name, arg)
         assert c.stage in loop.STAGES, name
         VLAConfig.from_config({**c.model.to_dict(), "attention_impl": None})
@@ -149,6 +150,17 @@ def test_configs_build_and_variants():
         assert h.data.paths == c.data.paths and h.data.generate == c.data.generate, name
         assert h.model.image_size // h.model.patch_size == 16, name
     assert loop.annotator_model(tl.load_config("objects_sim", "cpu64")).head.decoder.num_patches == 256
+    # the GPU claims config: 256 patches at 128 px, an LLM >10x the ViT (OpenVLA: 11x), and
+    # helpers (objects_sim:grid16) on the same 16x16 grid
+    from flax import nnx
+    from oat_jax.models import vla as vla_lib
+    c = tl.load_config("sim_256", "patches")
+    cfg = VLAConfig.from_config({**c.model.to_dict(), "vocab_size": 576, "attention_impl": None})
+    assert (c.model.image_size // cfg.featurizer.patch_size) ** 2 == 256
+    mm = flops_lib.matmul_params(nnx.state(nnx.eval_shape(lambda: vla_lib.build_vla(cfg))))
+    vit, llm = (sum(v for p, v in mm.items() if p.startswith(k)) for k in ("featurizer", "llm"))
+    assert llm > 10 * vit, (llm, vit)
+    assert loop.annotator_model(tl.load_config("objects_sim", "grid16")).head.decoder.num_patches == 256
 
 
 @pytest.mark.slow

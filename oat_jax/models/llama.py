@@ -108,6 +108,10 @@ VARIANTS: dict[str, LlamaConfig] = {
     # Simulator experiments; set vocab_size to the tokenizer's.
     "llama-small": LlamaConfig(vocab_size=32064, hidden_size=512, num_layers=8, num_heads=8,
                                num_kv_heads=8, intermediate_size=1408, max_positions=1024),
+    # GPU claims experiment (configs/sim_256.py): ~85M parameters beside vit-ti8's 5.5M, the
+    # LLM dominating the step as Llama-2-7B does beside OpenVLA's ViTs.
+    "llama-base": LlamaConfig(vocab_size=32064, hidden_size=768, num_layers=12, num_heads=12,
+                              num_kv_heads=12, intermediate_size=2048, max_positions=1024),
     # CPU-scale claims experiment: the LLM dominates the step, as Llama-2-7B does in OpenVLA.
     "llama-mini": LlamaConfig(vocab_size=32064, hidden_size=128, num_layers=4, num_heads=4,
                               num_kv_heads=4, intermediate_size=384, max_positions=512),

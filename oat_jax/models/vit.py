@@ -106,6 +106,10 @@ VARIANTS: dict[str, ViTConfig] = {
     # Small models trained from scratch (timm vit_small/tiny_patch16_224 shapes).
     "vit-s16": ViTConfig(width=384, depth=12, num_heads=6, mlp_dim=1536, patch_size=16),
     "vit-ti16": ViTConfig(width=192, depth=12, num_heads=3, mlp_dim=768, patch_size=16),
+    # GPU claims experiment (configs/sim_256.py): ViT-Ti on 8 px patches, so 128 px gives the
+    # paper's 256 patches (16x16) at a cost small beside the LLM's.
+    "vit-ti8": ViTConfig(width=192, depth=12, num_heads=3, mlp_dim=768, patch_size=8,
+                         image_size=128),
     # Helper encoder at CPU scale: 8 px patches (16x16 grid at 128 px), 4 blocks, 64 wide.
     "vit-mini8": ViTConfig(width=64, depth=4, num_heads=2, mlp_dim=256, patch_size=8,
                            image_size=128),

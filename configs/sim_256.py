@@ -1,0 +1,53 @@
+"""Oat-VLA vs the 256-patch baseline on one GPU: the paper's token counts and cost balance.
+
+    python experiments/sim_claims.py --config=configs/sim_256.py --variants=oat,patches \
+        --seeds=0 --steps=6000 --eval_every=2000 --episodes_per_task=5 \
+        --suites=spatial,object,goal,long --eval_batch_size=200 --out=runs/claims256 \
+        --set "data.paths=('data/sim20',)" --set data.generate.demos_per_task=20
+    python train.py --config=configs/sim_256.py:patches --workdir=runs/sim256_patches
+
+`configs/sim_small.py` has 64 patch tokens (ViT-S/16 at 128 px) and a ViT as large as its
+LLM, so there the token cut saves little: 1.47x fewer training FLOPs per sample by
+`oat_jax/train/flops.py` (1.56-1.64x measured, BENCHMARKS.md). Here, as in OpenVLA, the
+baseline sees 256 patch tokens (ViT-Ti on 8 px patches at 128 px: a 16x16 grid) and the LLM
+(12 layers, 768 wide, 85M matmul parameters) costs far more than the ViT (5.3M), as
+Llama-2-7B does beside DINOv2 + SigLIP: 170.9 against 38.2 GFLOP per training sample,
+4.47x (the 7B: 3.9x). Oat tokens from oracle labels (7 soft masks at the 16x16 grid, the
+3x3 grid at the projected gripper keypoint); every ablation of common.ABLATIONS applies.
+Full fine-tuning from random init, bf16 compute / fp32 weights, AdamW 3e-4, 500 warmup
+steps, cosine to 10 %, batch 64, OpenVLA's crop augmentation; the four-suite dataset at
+128 px (generated on first use, 50 demos per task; the claims runs use 20).
+
+Expect: not yet measured. From the FLOP count, at the ~35 % MFU of the 7B step on one H100,
+~2,000 (patches) and up to ~9,000 (oat) samples/s; the loader (`data.num_workers=-1`) must
+keep up with the latter (`bench/loader_throughput.py`, and the run's `input_wait_frac`).
+The helpers for `data.masks='dataset'` must mask the same 16x16 grid
+(`configs/objects_sim.py:grid16`).
+"""
+
+from configs import common
+
+
+def get_config(arg: str = ""):
+    c = common.base()
+    m = c.model
+    m.vision, m.image_size, m.patch_size = "vit-ti8", 128, 8    # 16x16 = 256 patches
+    m.llm, m.vocab_size = "llama-base", 0
+    m.visual_tokenizer = "oat"
+    m.dtype, m.param_dtype = "bfloat16", "float32"
+
+    d = c.data
+    d.paths = ("data/sim",)
+    d.masks = d.keypoints = "oracle"
+    d.image_aug = True
+    d.num_workers, d.read_threads = -1, 4
+    g = d.generate
+    g.enabled, g.suites, g.demos_per_task, g.batch_size = True, (
+        "spatial", "object", "goal", "long"), 50, 64
+
+    t = c.train
+    t.batch_size, t.steps = 64, 20_000
+    t.lr, t.schedule, t.warmup, t.end_lr_ratio = 3e-4, "cosine", 500, 0.1
+    t.log_every, t.ckpt_every = 50, 2_000
+    common.apply_variants(c, arg, common.ABLATIONS)
+    return c
