@@ -25,29 +25,14 @@ The helpers for `data.masks='dataset'` must mask the same 16x16 grid
 (`configs/objects_sim.py:grid16`).
 """
 
-from configs import common
+from configs import sim_small
 
 
 def get_config(arg: str = ""):
-    c = common.base()
+    """sim_small's data, recipe and variants (none of which touch the encoder or the LLM)
+    with this encoder and LLM."""
+    c = sim_small.get_config(arg)
     m = c.model
-    m.vision, m.image_size, m.patch_size = "vit-ti8", 128, 8    # 16x16 = 256 patches
-    m.llm, m.vocab_size = "llama-base", 0
-    m.visual_tokenizer = "oat"
-    m.dtype, m.param_dtype = "bfloat16", "float32"
-
-    d = c.data
-    d.paths = ("data/sim",)
-    d.masks = d.keypoints = "oracle"
-    d.image_aug = True
-    d.num_workers, d.read_threads = -1, 4
-    g = d.generate
-    g.enabled, g.suites, g.demos_per_task, g.batch_size = True, (
-        "spatial", "object", "goal", "long"), 50, 64
-
-    t = c.train
-    t.batch_size, t.steps = 64, 20_000
-    t.lr, t.schedule, t.warmup, t.end_lr_ratio = 3e-4, "cosine", 500, 0.1
-    t.log_every, t.ckpt_every = 50, 2_000
-    common.apply_variants(c, arg, common.ABLATIONS)
+    m.vision, m.patch_size = "vit-ti8", 8    # 16x16 = 256 patches at 128 px
+    m.llm = "llama-base"
     return c
