@@ -10,7 +10,7 @@
 # A session's plan (chain the calls: a machine is released after 30 s idle):
 #   1, 2: STAGES=claims bash bench/gpu_claims.sh 540   # issue #9, the second call resumes
 #   3:    STAGES="train7b train_sim256 peer frozen_vit" bash bench/gpu_all.sh
-#   4:    STAGES=latency bash bench/gpu_all.sh
+#   4:    STAGES="latency latency_unroll" bash bench/gpu_all.sh
 # bench/gpu_perf.sh and bench/gpu_sim.sh hold the fuller grids.
 set -u
 source "$(dirname "$0")/gpu_stage.sh"
@@ -32,6 +32,9 @@ stage frozen_vit 200 bash -c "$FV --lora_vision=false"
 # Per-layer policy (the default): ~45-60 s of compile per (tokenizer, batch) on a 7B.
 stage latency 420 python bench/latency.py --tokenizers=oat,patches --batches=1,8,64 --iters=10 \
   --out="$OUT/latency.jsonl" --plot="$OUT/latency_vs_batch.png"
+# The decode steps unrolled (sessions 28-29's 40.1 / 49.1 ms) against the scan above.
+stage latency_unroll 120 python bench/latency.py --tokenizers=oat --batches=1 --iters=10 \
+  --unroll_decode --out="$OUT/latency_unroll.jsonl"
 grep -h '"status": "ok"' "$OUT/train.jsonl" 2>/dev/null | python -c "
 import json,sys
 for l in sys.stdin:

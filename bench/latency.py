@@ -64,7 +64,7 @@ def weight_bytes(state, prefix: str) -> int:
 
 
 def bench_one(name: str, cfg: vla_lib.VLAConfig, tok: text.Tokenizer, batches, iters: int,
-              bw: float) -> list[dict]:
+              bw: float, unroll_decode: bool = False) -> list[dict]:
     model_abs = nnx.eval_shape(lambda: vla_lib.build_vla(cfg))
     t0 = time.perf_counter()
     state = random_state(cfg)
@@ -74,7 +74,7 @@ def bench_one(name: str, cfg: vla_lib.VLAConfig, tok: text.Tokenizer, batches, i
     stats = A.compute_norm_stats(np.random.default_rng(0).normal(size=(100, 7)))
     # --scan_layers times the stacked layout itself (the policy would unstack it by default).
     policy = Policy(nnx.merge(graphdef, state), tok, stats, prompt_len=32,
-                    unroll_layers=not cfg.scan_layers)
+                    unroll_layers=not cfg.scan_layers, unroll_decode=unroll_decode)
     llm_bytes = weight_bytes(state, "llm")
     other = sum(weight_bytes(state, p) for p in ("featurizer", "projector", "visual_tokenizer"))
     floor = (other + cfg.action_dim * llm_bytes) / bw
@@ -103,7 +103,8 @@ def bench_one(name: str, cfg: vla_lib.VLAConfig, tok: text.Tokenizer, batches, i
         ms = 1e3 * float(np.median(ts))
         rows.append(dict(tokenizer=name, batch=b, ms=ms, ms_p90=1e3 * float(np.percentile(ts, 90)),
                          actions_per_s=b / ms * 1e3, floor_ms=1e3 * floor, compile_s=compile_s,
-                         visual_tokens=model_abs.num_visual_tokens))
+                         visual_tokens=model_abs.num_visual_tokens,
+                         decode="unrolled" if unroll_decode else "scan"))
         print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -148,6 +149,9 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--scan_layers", action="store_true",
                    help="run the stacked (lax.scan) layout: 2.3x slower per action on an "
                         "H100, 5x faster to compile")
+    p.add_argument("--unroll_decode", action="store_true",
+                   help="the 6 decode steps unrolled (session 28-29 latencies) instead of "
+                        "one lax.scan body (the policy's default: ~2x faster to compile)")
     p.add_argument("--out", default="")
     p.add_argument("--plot", default="", help="PNG of ms and actions/s against batch")
     a = p.parse_args(argv)
@@ -163,7 +167,8 @@ def main(argv=None) -> list[dict]:
                                 vocab_size=vocab,
                                 visual_tokenizer=name, dtype="bfloat16", param_dtype="bfloat16",
                                 scan_layers=a.scan_layers)
-        rows += bench_one(name, cfg, tok, [int(b) for b in a.batches.split(",")], a.iters, bw)
+        rows += bench_one(name, cfg, tok, [int(b) for b in a.batches.split(",")], a.iters, bw,
+                          a.unroll_decode)
     print(f"\n{'tokenizer':>10} {'batch':>5} {'ms':>8} {'p90':>8} {'act/s':>8} {'floor ms':>8}")
     for r in rows:
         print(f"{r['tokenizer']:>10} {r['batch']:>5} {r['ms']:8.2f} {r['ms_p90']:8.2f} "

@@ -53,7 +53,7 @@ class Policy:
     def __init__(self, model: VLA, tokenizer: Tokenizer, norm_stats: NormStats, *,
                  annotate: AnnotateFn | None = None,
                  annotate_features: FeatureAnnotateFn | None = None, prompt_len: int = 64,
-                 unroll_layers: bool = True):
+                 unroll_layers: bool = True, unroll_decode: bool = False):
         if annotate is not None and annotate_features is not None:
             raise ValueError("pass one of annotate (own encoders) and annotate_features "
                              "(the VLA's ViT features), not both")
@@ -79,6 +79,7 @@ class Policy:
         self.annotate = annotate
         self.annotate_features = annotate_features
         self.prompt_len = prompt_len
+        self.unroll_decode = unroll_decode  # VLA.generate's: the scan compiles ~2x faster
         self.image_hw = model.cfg.featurizer.image_hw
         self._prompts: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._jit = jax.jit(self.apply)
@@ -104,7 +105,7 @@ class Policy:
         model = nnx.merge(self.graphdef, state)
         action_ids = model.generate(images, ids, attn_mask, self.action_tokenizer,
                                     object_masks, gripper_kp, gripper_valid,
-                                    self.annotate_features)
+                                    self.annotate_features, self.unroll_decode)
         normalized = self.action_tokenizer.decode_jnp(action_ids)
         return unnormalize(normalized, self.norm_stats, xp=jnp)
 

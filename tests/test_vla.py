@@ -101,6 +101,12 @@ def test_generate_equals_uncached_greedy_and_teacher_forcing(tok):
         model, batch, jnp.asarray(prompts["ids"]), jnp.asarray(prompts["attn_mask"]))
     gen = np.asarray(gen)
     assert gen.shape == (2, 7) and at.is_action_id(gen).all()
+    # The decode steps unrolled (one LLM copy per step) give the scan's tokens.
+    unrolled = nnx.jit(lambda m, b, i, a: m.generate(
+        b["images"], i, a, at, b["object_masks"], b["gripper_kp"], b["gripper_valid"],
+        unroll_decode=True))(model, batch, jnp.asarray(prompts["ids"]),
+                             jnp.asarray(prompts["attn_mask"]))
+    np.testing.assert_array_equal(np.asarray(unrolled), gen)
     lo, hi = at.first_id, at.vocab_size
     for r in range(2):
         # Uncached greedy over the real tokens only: [BOS] visual prompt generated...

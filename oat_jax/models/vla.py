@@ -200,7 +200,7 @@ class VLA(nnx.Module):
     # ------------------------------------------------------------------ inference
     def generate(self, images, ids, attn_mask, action_tokenizer: ActionTokenizer,
                  object_masks=None, gripper_kp=None, gripper_valid=None,
-                 annotate_features=None) -> jax.Array:
+                 annotate_features=None, unroll_decode: bool = False) -> jax.Array:
         """Greedy decoding of `action_dim` action tokens with the KV cache.
 
         Args:
@@ -208,6 +208,10 @@ class VLA(nnx.Module):
           ids, attn_mask: `(B, L)` left-padded prompts (`Tokenizer.inference_tokens`).
           action_tokenizer: the ids that may be emitted (decoding is constrained to them).
           annotate_features: see `visual_embeddings`.
+          unroll_decode: the 6 decode steps as 6 copies of the LLM in the program instead of
+            one `lax.scan` body; same tokens. The scan compiles about 2x faster
+            (`sim_small`'s policy on CPU: 6.2 against 13.8 s), which counts in every
+            evaluation's rollout compile.
 
         Returns:
           `(B, action_dim) int32` action token ids.
@@ -228,14 +232,17 @@ class VLA(nnx.Module):
 
         tok = pick(logits[:, -1])
         pos = positions[:, -1] + 1
-        out = [tok]
-        for _ in range(self.cfg.action_dim - 1):  # static: 6 steps, unrolled
+
+        def step(carry, _):
+            tok, pos, cache = carry
             step_logits, cache = self.llm.decode_step(self.llm.embed(tok[:, None]),
                                                       pos[:, None], cache)
-            tok = pick(step_logits[:, 0])
-            pos = pos + 1
-            out.append(tok)
-        return jnp.stack(out, axis=1)
+            nxt = pick(step_logits[:, 0])
+            return (nxt, pos + 1, cache), nxt
+
+        _, rest = jax.lax.scan(step, (tok, pos, cache), None, length=self.cfg.action_dim - 1,
+                               unroll=bool(unroll_decode))
+        return jnp.concatenate([tok[:, None], rest.T], axis=1)
 
     def _check_images(self, images):
         h, w = self.cfg.featurizer.image_hw
