@@ -12,11 +12,5 @@ stage train $((TRAIN_S + 20)) python bench/train_throughput.py --preset=h100 \
 stage latency "$LAT_S" python bench/latency.py --tokenizers=oat --batches=1,8 --iters=10 \
   --out="$OUT/latency.jsonl"
 stage peer "$PEER_S" python bench/peer_torch.py --preset=h100 --out="$OUT/peer.jsonl"
-# Where the 7B oat step's time goes: the same step with frozen ViTs and projector (forward
-# only) against OpenVLA's LoRA on them; run alone: STAGES=frozen_vit bash bench/gpu_perf.sh
-if [[ " ${STAGES:-} " == *" frozen_vit "* ]]; then
-  FV="python bench/train_throughput.py --isolate=false --time_budget_s=0 --sizes=7b \
-    --tokenizers=oat --modes=lora --batches=64 --out=$OUT/train.jsonl"
-  stage frozen_vit 240 bash -c "$FV --lora_vision=true && $FV --lora_vision=false"
-fi
+# The frozen-ViT pair is bench/gpu_all.sh's frozen_vit stage.
 tail -n 60 "$OUT/stages.log"

@@ -4,7 +4,7 @@
         --config.data.paths="('data/sim20',)" --workers=0,4,12       # oat
     python bench/loader_throughput.py --config=configs/sim_small.py:patches ...  # baseline
 
-Builds the loader exactly as train.py does (`loop.prepare_data`, `pipeline.FrameLoader`,
+Builds the loader exactly as train.py does (`loop.prepare_data(...).loader()`,
 `pipeline.make_dataset`) and times (1) `FrameLoader.random_map` alone on one thread (read,
 crop, oracle masks, keypoint, text: microseconds per sample, the median of --repeats chunks
 of --samples) and (2) the batched pipeline for each --workers value (`data.num_workers`,
@@ -21,6 +21,7 @@ import sys
 import tempfile
 import time
 
+import numpy as np
 from absl import app, flags
 from ml_collections import config_flags
 
@@ -41,7 +42,6 @@ FLAGS = flags.FLAGS
 def single_thread_us(loader: pipeline.FrameLoader, index, samples: int, repeats: int,
                      seed: int = 0) -> float:
     """Median microseconds per `random_map` call over `repeats` chunks of random frames."""
-    import numpy as np
     rng = np.random.default_rng(seed)
     for e in index[:8]:  # opens the files, fills the handle cache
         loader.random_map(e, rng)
@@ -75,10 +75,9 @@ def main(argv) -> None:
     config = _CONFIG.value
     with tempfile.TemporaryDirectory() as workdir:  # the tokenizer and stats go here
         data = loop.prepare_data(config, workdir)
-    loader = pipeline.FrameLoader(data.files, data.spec, data.image_hw, norm_stats=data.stats,
-                                  tokenizer=data.tokenizer)
+    loader = data.loader()
     index = pipeline.build_index(data.files)
-    row = dict(config=sys.argv[1] if len(sys.argv) > 1 else "", masks=data.spec.masks,
+    row = dict(config=config_flags.get_config_filename(FLAGS["config"]), masks=data.spec.masks,
                keypoints=data.spec.keypoints, image_size=data.spec.image_size,
                image_aug=data.spec.image_aug, frames=int(len(index)), cpus=os.cpu_count(),
                batch=config.train.batch_size, read_threads=config.data.read_threads)

@@ -98,12 +98,11 @@ def summarize(events: Sequence[dict], device: str = "/device:GPU", top: int = 25
     kinds = collections.Counter()
     for name, us in total.items():
         kinds[kind_of(name)] += us
-    frac = (lambda us: us / busy) if busy else (lambda us: 0.0)
     return {"device": device, "processes": sorted(proc[p] for p in pids), "span_us": span,
             "busy_us": busy, "busy_frac": busy / span if span else 0.0,
             "kinds": dict(kinds.most_common()),
             "top": [{"name": n, "kind": kind_of(n), "us": us, "count": count[n],
-                     "frac": frac(us)} for n, us in total.most_common(top)]}
+                     "frac": us / busy if busy else 0.0} for n, us in total.most_common(top)]}
 
 
 def table(s: dict, steps: int = 1) -> str:

@@ -509,22 +509,20 @@ def _profile(compiled, state, batch, opts, tag: str) -> tuple[Any, dict]:
     time went and returns (state, `trace_summary.summarize` of the trace, top 15)."""
     out = os.path.join(opts.profile_dir, "".join(c if c.isalnum() or c in "._-" else "_"
                                                  for c in tag))
-    try:  # a profiler that cannot start (no CUPTI, say) costs the profile, not the row
+    device = "/device:GPU" if jax.devices()[0].platform == "gpu" else "/host:CPU"
+    # A profiler that cannot start (no CUPTI, say) or a trace without the device's lines
+    # costs the row its profile, not its timing.
+    try:
         with jax.profiler.trace(out, create_perfetto_trace=True):
             for _ in range(opts.profile_steps):
                 state, m = compiled(state, batch)
             jax.block_until_ready((state, m))
+        s = trace_summary.summarize(trace_summary.load_events(trace_summary.find_trace(out)),
+                                    device, top=15)
     except Exception as e:  # noqa: BLE001
         if is_oom(e):
             raise
         print(f"[{tag}] no profile: {_error_status(e)}", flush=True)
-        return state, {"error": _error_status(e)}
-    device = "/device:GPU" if jax.devices()[0].platform == "gpu" else "/host:CPU"
-    try:  # the timing stands whatever the trace holds
-        s = trace_summary.summarize(trace_summary.load_events(trace_summary.find_trace(out)),
-                                    device, top=15)
-    except (OSError, ValueError, KeyError) as e:
-        print(f"[{tag}] no profile summary: {_error_status(e)}", flush=True)
         return state, {"error": _error_status(e)}
     s["steps"] = opts.profile_steps
     print(f"[{tag}] profile of {opts.profile_steps} steps ({out}):\n"

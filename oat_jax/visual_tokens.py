@@ -203,10 +203,11 @@ def label_masks(labels, n_slots: int, grid_hw: Sequence[int], *, num_labels: int
     ids = xp.arange(big)
     lead = lab.shape[:-2]
     if xp is np:  # the data pipeline's hot path: count (patch, label) pairs, no one-hot
+        n_frames = int(np.prod(lead))
         patch = ((np.arange(h) // (h // hp))[:, None] * wp + np.arange(w) // (w // wp))
-        frame = np.arange(int(np.prod(lead)), dtype=np.int64).reshape(*lead, 1, 1)
+        frame = np.arange(n_frames, dtype=np.int64).reshape(*lead, 1, 1)
         pairs = (frame * (hp * wp) + patch) * big + lab
-        counts = np.bincount(pairs.ravel(), minlength=int(np.prod(lead)) * hp * wp * big)
+        counts = np.bincount(pairs.ravel(), minlength=n_frames * hp * wp * big)
         # count / n in float32 is the one-hot mean's value exactly (integer sums < 2^24).
         frac = (counts.astype(np.float32) / np.float32((h // hp) * (w // wp))).reshape(
             *lead, hp * wp, big)                                          # (..., K, L)

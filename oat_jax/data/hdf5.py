@@ -422,26 +422,28 @@ class TaskFile:
 
     def _dataset(self, demo: int | str, key: str) -> h5py.Dataset:
         """The cached dataset `key` of one demo; names the demo's keys when it has no `key`."""
-        name = self.demo_names[demo] if isinstance(demo, (int, np.integer)) and (
-            0 <= demo < self.num_demos) else demo
+        name = self._demo_name(demo)
         self._file()  # (re)opens, and drops the cache, in a new process
         ds = self._datasets.get((name, key))
         if ds is None:
-            ep = self._demo(demo)
+            ep = self._demo(name)
             if key not in ep:
-                raise KeyError(f"{self.path} {ep.name.split('/')[-1]}: no key {key!r} "
-                               f"(has {self.keys(demo)})")
+                raise KeyError(f"{self.path} {name}: no key {key!r} (has {self.keys(name)})")
             ds = self._datasets[(name, key)] = ep[key]
         return ds
 
-    def _demo(self, demo: int | str) -> h5py.Group:
+    def _demo_name(self, demo: int | str) -> str:
+        """A demo's group name from its index or name; raises for one the file lacks."""
         if isinstance(demo, (int, np.integer)):
             if not 0 <= demo < self.num_demos:
                 raise IndexError(f"{self.path}: demo {demo} out of range [0, {self.num_demos})")
-            demo = self.demo_names[demo]
+            return self.demo_names[demo]
         if demo not in self.demo_names:
             raise KeyError(f"{self.path}: no demo {demo!r}")
-        return self._file()[DATA][demo]
+        return demo
+
+    def _demo(self, demo: int | str) -> h5py.Group:
+        return self._file()[DATA][self._demo_name(demo)]
 
     def keys(self, demo: int | str = 0) -> list[str]:
         """Dataset keys of one demo, e.g. ["actions", "obs/agentview_rgb", ...]."""

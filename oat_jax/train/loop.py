@@ -329,6 +329,10 @@ class _Data:
     tokenizer: text_lib.Tokenizer | None
     stats: actions_lib.NormStats | None
 
+    def loader(self) -> pipeline.FrameLoader:
+        return pipeline.FrameLoader(self.files, self.spec, self.image_hw,
+                                    norm_stats=self.stats, tokenizer=self.tokenizer)
+
 
 def prepare_data(config, workdir: str) -> _Data:
     """Task files, tokenizer and norm stats (the workdir's, or made and saved there); fills
@@ -409,10 +413,8 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
     counts = factory.param_counts()
     logging.info("params: %s, mesh %s, %d processes", counts, dict(mesh.shape),
                  jax.process_count())
-    loader = pipeline.FrameLoader(data.files, data.spec, data.image_hw,
-                                  norm_stats=data.stats, tokenizer=data.tokenizer)
     data_iter = iter(pipeline.make_dataset(
-        loader, pipeline.build_index(data.files), global_batch=tc.batch_size,
+        data.loader(), pipeline.build_index(data.files), global_batch=tc.batch_size,
         seed=config.seed, process_index=jax.process_index(),
         process_count=jax.process_count(), read_threads=config.data.read_threads,
         prefetch=config.data.prefetch, num_workers=config.data.num_workers))
