@@ -60,6 +60,8 @@ def base() -> ml_collections.ConfigDict:
     d.image_aug = False                # OpenVLA's random crop (eval then center-crops)
     d.crop_scale = 0.9
     d.crop_shared_offset = True        # dlimp's equal x/y crop offsets (OpenVLA's quirk)
+    d.device_transforms = False        # the crop's pixels and the oracle masks in the train
+                                       # step (data/device_transforms.py): a cheaper loader
     d.masks = "oracle"                 # 'dataset' | 'oracle' | 'none'
     d.keypoints = "oracle"             # 'dataset' | 'oracle' | 'none'
     d.num_workers = 0                  # Grain worker processes (0: threads only; -1: auto)

@@ -31,6 +31,7 @@ def get_config(arg: str = ""):
     d.masks = d.keypoints = "oracle"
     d.image_aug = True
     d.num_workers, d.read_threads = -1, 4   # -1: CPUs - 2 (its GPU step outruns 4 workers)
+    d.device_transforms = True   # crop + masks in the step: the loader's cost per oat sample / 4
     g = d.generate
     g.enabled, g.suites, g.demos_per_task, g.batch_size = True, (
         "spatial", "object", "goal", "long"), 50, 64

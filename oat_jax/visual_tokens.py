@@ -215,10 +215,24 @@ def label_masks(labels, n_slots: int, grid_hw: Sequence[int], *, num_labels: int
         onehot = (lab[..., None] == ids).astype(xp.float32)               # (..., H, W, L)
         frac = onehot.reshape(*lead, hp, h // hp, wp, w // wp, big).mean(axis=(-4, -2))
         frac = frac.reshape(*lead, hp * wp, big)                          # (..., K, L)
-    is_obj = ids >= first_object
-    present = (frac.sum(-2) > 0) & is_obj                                 # (..., L)
-    rank = xp.cumsum(present.astype(xp.int32), axis=-1) - 1
-    slot = xp.where(is_obj, xp.where(present & (rank < n_slots - first_object),
-                                     first_object + rank, background), ids)
+    slot = label_slots(frac.sum(-2) > 0, n_slots, first_object=first_object,
+                       background=background, xp=xp)                      # (..., L)
     assign = (slot[..., None] == xp.arange(n_slots)).astype(xp.float32)   # (..., L, N)
     return xp.einsum("...kl,...ln->...nk", frac, assign)
+
+
+def label_slots(present, n_slots: int, *, first_object: int = 2, background: int = 0, xp=jnp):
+    """`label_masks`' slot of every label: labels below `first_object` keep their own, the
+    present objects take the next slots in label order, the rest go to `background`.
+
+    Args:
+      present: `(..., L)` bool, whether label l occurs in the frame.
+    Returns:
+      `(..., L)` int32 slots in [0, n_slots).
+    """
+    ids = xp.arange(present.shape[-1])
+    is_obj = ids >= first_object
+    present = present & is_obj
+    rank = xp.cumsum(present.astype(xp.int32), axis=-1) - 1
+    return xp.where(is_obj, xp.where(present & (rank < n_slots - first_object),
+                                     first_object + rank, background), ids).astype(xp.int32)

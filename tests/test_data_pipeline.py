@@ -102,6 +102,44 @@ def test_oracle_masks_fractions_and_crop():
     assert T.keypoint_valid(np.array([64.0, 3.0]), True, (64, 64)) == False  # noqa: E712
 
 
+def test_per_row_crop_tables_equal_the_reference_crop():
+    import jax
+    import jax.numpy as jnp
+    from oat_jax.data import device_transforms as DT
+    r = np.random.default_rng(4)
+    imgs = r.integers(0, 256, (5, 24, 24, 3), dtype=np.uint8)
+    boxes = [T.random_crop_box(r, 0.8, 1.0, shared_offset=i % 2 == 0) for i in range(5)]
+    tables = [T.crop_tables(b, (24, 24), (24, 24)) for b in boxes]
+    batch = {k: np.stack([t[k] for t in tables]) for k in tables[0]}
+    got = jax.jit(lambda b, i: DT.crop_images(i, b["crop_y"], b["crop_x"], b["crop_w"]))(
+        batch, imgs)
+    want = np.stack([T.to_uint8(T.crop_and_resize(im, b, (24, 24))) for im, b in zip(imgs, boxes)])
+    np.testing.assert_array_equal(np.asarray(got), want)
+    # numpy on the same tables: the same float32 values (one lerp, one order of operations)
+    t = tables[1]
+    np.testing.assert_array_equal(
+        T.lerp_taps(imgs[1], t["crop_y"][0], t["crop_y"][1], t["crop_w"][0], t["crop_x"][0],
+                    t["crop_x"][1], t["crop_w"][1]), T.crop_and_resize(imgs[1], boxes[1], (24, 24)))
+    with pytest.raises(ValueError, match="reaches outside the image"):
+        T.crop_tables((0.0, 0.0, 1.0, 1.2), (24, 24), (24, 24))
+
+
+def test_slot_map_carries_the_oracle_masks():
+    from oat_jax import visual_tokens
+    r = np.random.default_rng(5)
+    for dtype in (np.uint8, np.int32):
+        # 12 labels: background, gripper, 10 objects, more than the slots; some absent
+        seg = r.choice([0, 1, 2, 4, 5, 7, 9, 11], size=(32, 32)).astype(dtype)
+        for n in (3, 7, 15):
+            slots = T.slot_map(seg, n)
+            assert slots.dtype == np.uint8 and slots.max() < n
+            got = visual_tokens.label_masks(slots, n, (4, 4), num_labels=n, xp=np)
+            np.testing.assert_array_equal(got, T.oracle_masks(seg, n, (4, 4)))
+    # by hand: objects 4 and 9 take slots 2 and 3; 11 is beyond 4 slots -> background
+    seg = np.array([[0, 1], [4, 9], [11, 9]], np.uint8)
+    assert T.slot_map(seg, 4).tolist() == [[0, 1], [2, 3], [0, 3]]
+
+
 # ----------------------------------------------------------------------------- pipeline
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
@@ -145,6 +183,32 @@ def test_samples_shapes_values_and_tokens(dataset):
         got = b["ids"][i][b["loss_mask"][i]][:7]
         np.testing.assert_array_equal(got, want)
         assert b["ids"][i][b["loss_mask"][i]][7] == tok.eos_id
+
+
+@pytest.mark.parametrize("size, aug", [(64, True), (32, True), (64, False)])
+def test_device_transforms_give_the_host_paths_batch(dataset, size, aug):
+    """Same draws, same batch: the loader's uncropped frames, crop tables and slot maps,
+    finished in a jitted function, equal the host-transformed batch bit for bit."""
+    import dataclasses
+    import jax
+    from oat_jax.data import device_transforms as DT
+    _, files, tok, stats = dataset
+    spec = pipeline.PipelineSpec(image_size=size, patch_size=8, resize=size != 64,
+                                 image_aug=aug, crop_scale=0.8, max_len=48)
+    hw = pipeline.check_dataset(files, spec)
+    host = pipeline.FrameLoader(files, spec, hw, norm_stats=stats, tokenizer=tok)
+    dev_spec = dataclasses.replace(spec, device_transforms=True)
+    dev = pipeline.FrameLoader(files, dev_spec, hw, norm_stats=stats, tokenizer=tok)
+    (want,), _ = _batches(host, files, 1, global_batch=16)
+    (raw,), _ = _batches(dev, files, 1, global_batch=16)
+    assert ("crop_y" in raw) == aug and "slot_map" in raw and "object_masks" not in raw
+    got = jax.jit(lambda b: DT.finish(b, n_slots=spec.n_slots, grid_hw=spec.grid))(raw)
+    assert sorted(got) == sorted(want)
+    for k in want:
+        assert got[k].dtype == want[k].dtype, k
+        np.testing.assert_array_equal(np.asarray(got[k]), want[k], err_msg=k)
+    if aug:   # the crops really moved the pixels
+        assert not np.array_equal(raw["images"], want["images"])
 
 
 def test_order_is_seeded_split_over_processes_and_resumable(dataset):

@@ -48,6 +48,9 @@ class PipelineSpec:
     image_aug: OpenVLA's random crop (`crop_scale` area, ratio 1); `crop_shared_offset`
       keeps dlimp's equal height/width offsets (transforms docstring).
     max_len: token row length L.
+    device_transforms: leave the bilinear crop and the oracle masks to the train step
+      (`device_transforms.finish`): samples then carry the uncropped image with `crop_y`,
+      `crop_x`, `crop_w` and a `slot_map` instead of `object_masks` (FrameLoader).
     (Real LIBERO files store images upside down: open them with `flip_vertical=True`.)
     """
 
@@ -62,6 +65,7 @@ class PipelineSpec:
     crop_scale: float = 0.9
     crop_shared_offset: bool = True
     max_len: int = 64
+    device_transforms: bool = False
 
     def __post_init__(self):
         for name in ("masks", "keypoints"):
@@ -184,6 +188,10 @@ class FrameLoader(grain.transforms.RandomMap):
       ids (L,) int32, attn_mask (L,) bool, loss_mask (L,) bool, actions (7,) float32 raw
         [text];
       frame (3,) int32 (file, demo, t), for provenance.
+    With `spec.device_transforms`, images are uncropped and `crop_y`, `crop_x` (2, S) int32
+    and `crop_w` (2, S) float32 say how to crop them [image_aug]; oracle masks come as
+    `slot_map` (S, S) uint8 (`transforms.slot_map` of the cropped labels). The train step
+    turns them into the keys above (`device_transforms.finish`).
     """
 
     def __init__(self, files: Sequence[hdf5.TaskFile], spec: PipelineSpec, image_hw,
@@ -219,21 +227,29 @@ class FrameLoader(grain.transforms.RandomMap):
         image = T.resize_image(f.read(di, hdf5.AGENTVIEW_RGB, t), out_hw)
         if image.shape != (s, s, 3):
             raise ValueError(f"{f.path} demo {di} t={t}: image {image.shape} != {(s, s, 3)}")
-        if box != T.FULL_BOX:
+        sample = {"frame": np.asarray([fi, di, t], np.int32)}
+        if spec.device_transforms and spec.image_aug:   # cropped in the train step
+            sample.update(T.crop_tables(box, out_hw, out_hw))
+        elif box != T.FULL_BOX:
             image = T.to_uint8(T.crop_and_resize(image, box, out_hw))
-        sample = {"images": image, "frame": np.asarray([fi, di, t], np.int32)}
+        sample["images"] = image
 
         if spec.wants_masks:
             if spec.masks == "oracle":
                 seg = T.resize_labels(f.read(di, hdf5.AGENTVIEW_SEG, t), out_hw)
                 if box != T.FULL_BOX:
                     seg = T.crop_and_resize(seg, box, out_hw, method="nearest")
-                masks = T.oracle_masks(seg, spec.n_slots, spec.grid)
+                if spec.device_transforms:
+                    sample["slot_map"] = T.slot_map(seg, spec.n_slots)
+                    masks = None
+                else:
+                    masks = T.oracle_masks(seg, spec.n_slots, spec.grid)
             else:
                 masks = np.asarray(f.read(di, hdf5.OBJECT_MASKS, t), np.float32)
                 if box != T.FULL_BOX:
                     masks = T.crop_masks(masks, box, spec.grid, out_hw)
-            sample["object_masks"] = masks
+            if masks is not None:
+                sample["object_masks"] = masks
 
         if spec.wants_keypoints:
             key = hdf5.GRIPPER_KP if spec.keypoints == "dataset" else hdf5.GRIPPER_PX
@@ -334,7 +350,8 @@ def spec_from_config(config) -> PipelineSpec:
                         masks=d.masks, keypoints=d.keypoints, fields=tuple(fields),
                         resize=d.resize, image_aug=d.image_aug, crop_scale=d.crop_scale,
                         crop_shared_offset=d.crop_shared_offset,
-                        max_len=config.tokenizer.max_len)
+                        max_len=config.tokenizer.max_len,
+                        device_transforms=d.get("device_transforms", False))
 
 
 def instructions(files: Sequence[hdf5.TaskFile]) -> list[str]:

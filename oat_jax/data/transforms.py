@@ -64,6 +64,54 @@ def _sample_coords(lo: float, hi: float, n_in: int, n_out: int) -> np.ndarray:
     return np.array([0.5 * (lo + hi) * (n_in - 1)])
 
 
+def bilinear_taps(lo: float, hi: float, n_in: int, n_out: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One axis of the bilinear `crop_and_resize`: source rows `i0`, `i1` (int32), the
+    weight of `i1` (float32) and whether the sample lies inside the image, each (n_out,)."""
+    c = _sample_coords(lo, hi, n_in, n_out)
+    ok = (c >= 0) & (c <= n_in - 1)
+    i0 = np.clip(np.floor(c), 0, n_in - 1).astype(np.int32)
+    i1 = np.clip(np.ceil(c), 0, n_in - 1).astype(np.int32)
+    return i0, i1, (c - np.floor(c)).astype(np.float32), ok
+
+
+def nearest_taps(lo: float, hi: float, n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray]:
+    """One axis of the nearest `crop_and_resize`: source index (int32; rounds half away from
+    zero, as TF's std::round) and whether the sample lies inside the image, each (n_out,)."""
+    c = _sample_coords(lo, hi, n_in, n_out)
+    ok = (c >= 0) & (c <= n_in - 1)
+    return np.clip(np.copysign(np.floor(np.abs(c) + 0.5), c), 0, n_in - 1).astype(np.int32), ok
+
+
+def lerp_taps(image, y0, y1, wy, x0, x1, wx, xp=np):
+    """Bilinear samples of `(..., H, W, C)` at the taps, float32 `(..., oh, ow, C)`.
+
+    Taps are `(oh,)` / `(ow,)` arrays, or `(B, oh)` / `(B, ow)` for a `(B, H, W, C)` batch
+    with its own crop per row (`device_transforms`). TF's order of operations (x, then y),
+    so numpy and jnp give the same float32 values."""
+    f = xp.asarray(image).astype(xp.float32)
+    if np.ndim(y0) == 2:   # (B, H, W, C), taps (B, n): row b gathers its own taps
+        def rows(a, i):
+            return xp.take_along_axis(a, i[:, :, None, None], axis=1)
+
+        def cols(a, i):
+            return xp.take_along_axis(a, i[:, None, :, None], axis=2)
+        wy, wx = wy[:, :, None, None], wx[:, None, :, None]
+    else:
+        def rows(a, i):
+            return xp.take(a, i, axis=-3)
+
+        def cols(a, i):
+            return xp.take(a, i, axis=-2)
+        wy, wx = wy[:, None, None], wx[None, :, None]
+
+    def lerp_x(r):
+        left = cols(r, x0)
+        return left + (cols(r, x1) - left) * wx
+    top, bottom = lerp_x(rows(f, y0)), lerp_x(rows(f, y1))
+    return top + (bottom - top) * wy
+
+
 def crop_and_resize(image, box: Box, out_hw: Sequence[int], method: str = "bilinear", xp=np):
     """`tf.image.crop_and_resize` with one box, in numpy or (xp=jnp) inside jit.
 
@@ -84,28 +132,33 @@ def crop_and_resize(image, box: Box, out_hw: Sequence[int], method: str = "bilin
     h_in, w_in = img.shape[-3], img.shape[-2]
     oh, ow = int(out_hw[0]), int(out_hw[1])
     # Sampling positions and weights are static: computed on the host.
-    ys = _sample_coords(box[0], box[2], h_in, oh)
-    xs = _sample_coords(box[1], box[3], w_in, ow)
-    ok = (((ys >= 0) & (ys <= h_in - 1))[:, None] & ((xs >= 0) & (xs <= w_in - 1))[None, :])
-    ok = ok[:, :, None]
     if method == "nearest":
-        yi = np.clip(np.copysign(np.floor(np.abs(ys) + 0.5), ys), 0, h_in - 1).astype(np.int32)
-        xi = np.clip(np.copysign(np.floor(np.abs(xs) + 0.5), xs), 0, w_in - 1).astype(np.int32)
+        yi, yok = nearest_taps(box[0], box[2], h_in, oh)
+        xi, xok = nearest_taps(box[1], box[3], w_in, ow)
         out = xp.take(xp.take(img, yi, axis=-3), xi, axis=-2)
-        out = xp.where(ok, out, xp.zeros_like(out))
     else:
-        f = xp.asarray(img).astype(xp.float32)
-        y0, y1 = (np.clip(g(ys), 0, h_in - 1).astype(np.int32) for g in (np.floor, np.ceil))
-        x0, x1 = (np.clip(g(xs), 0, w_in - 1).astype(np.int32) for g in (np.floor, np.ceil))
-        wy = (ys - np.floor(ys)).astype(np.float32)[:, None, None]
-        wx = (xs - np.floor(xs)).astype(np.float32)[None, :, None]
-        top, bottom = xp.take(f, y0, axis=-3), xp.take(f, y1, axis=-3)
-        def lerp_x(r):
-            left = xp.take(r, x0, axis=-2)
-            return left + (xp.take(r, x1, axis=-2) - left) * wx
-        top, bottom = lerp_x(top), lerp_x(bottom)
-        out = xp.where(ok, top + (bottom - top) * wy, xp.float32(0))
+        y0, y1, wy, yok = bilinear_taps(box[0], box[2], h_in, oh)
+        x0, x1, wx, xok = bilinear_taps(box[1], box[3], w_in, ow)
+        out = lerp_taps(img, y0, y1, wy, x0, x1, wx, xp=xp)
+    ok = (yok[:, None] & xok[None, :])[:, :, None]
+    if not ok.all():
+        out = xp.where(ok, out, xp.zeros_like(out))
     return out[..., 0] if labels else out
+
+
+def crop_tables(box: Box, in_hw: Sequence[int], out_hw: Sequence[int]) -> dict[str, np.ndarray]:
+    """One frame's bilinear crop as arrays, for `device_transforms.finish` to apply in the
+    train step: `crop_y`, `crop_x` int32 (2, oh) / (2, ow) source rows / columns (i0, i1),
+    `crop_w` float32 (2, n) the weights (y; x; needs oh == ow). The box must lie inside the
+    image (the random crop's always does): the device path does not zero outside samples."""
+    y0, y1, wy, yok = bilinear_taps(box[0], box[2], int(in_hw[0]), int(out_hw[0]))
+    x0, x1, wx, xok = bilinear_taps(box[1], box[3], int(in_hw[1]), int(out_hw[1]))
+    if not (yok.all() and xok.all()):
+        raise ValueError(f"crop box {box} reaches outside the image")
+    if len(wy) != len(wx):
+        raise ValueError(f"crop tables need a square output; got {tuple(out_hw)}")
+    return {"crop_y": np.stack([y0, y1]), "crop_x": np.stack([x0, x1]),
+            "crop_w": np.stack([wy, wx])}
 
 
 def center_crop(images, scale: float = 0.9, xp=np):
@@ -180,6 +233,23 @@ def oracle_masks(seg: np.ndarray, n_slots: int, grid_hw: Sequence[int]) -> np.nd
     return np.ascontiguousarray(visual_tokens.label_masks(
         seg, n_slots, grid_hw, first_object=hdf5.SEG_FIRST_OBJECT,
         background=hdf5.SEG_BACKGROUND, xp=np), dtype=np.float32)
+
+
+def slot_map(seg: np.ndarray, n_slots: int) -> np.ndarray:
+    """Each pixel's slot under `oracle_masks`, `(H, W)` uint8: `label_masks` of this map
+    (as labels < n_slots) equals `oracle_masks(seg)`, so the train step can make the masks
+    from 1 byte per pixel (`device_transforms.finish`) while the slot order, which depends on
+    the objects visible in the whole frame, is settled here."""
+    if n_slots < 2:
+        raise ValueError(f"oracle masks need n_slots >= 2 (background, gripper); got {n_slots}")
+    lab = np.asarray(seg)
+    if lab.dtype != np.uint8:   # the simulator's labels are uint8: index them as they are
+        lab = np.where(lab < 0, hdf5.SEG_BACKGROUND, lab).astype(np.int64)
+    big = max(int(lab.max(initial=0)) + 1, n_slots)
+    present = np.bincount(lab.ravel(), minlength=big) > 0
+    lut = visual_tokens.label_slots(present, n_slots, first_object=hdf5.SEG_FIRST_OBJECT,
+                                    background=hdf5.SEG_BACKGROUND, xp=np)
+    return lut.astype(np.uint8)[lab]
 
 
 def crop_masks(masks: np.ndarray, box: Box, grid_hw: Sequence[int],

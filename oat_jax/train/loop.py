@@ -20,6 +20,7 @@ Everything written to the workdir is written by process 0 only and atomically: t
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import os
 import time
@@ -37,6 +38,7 @@ from oat_jax import actions as actions_lib
 from oat_jax import fileio
 from oat_jax import checkpoint as ckpt_lib
 from oat_jax import text as text_lib
+from oat_jax.data import device_transforms
 from oat_jax.data import pipeline
 from oat_jax.data import stats as stats_lib
 from oat_jax.train import flops as flops_lib
@@ -390,6 +392,19 @@ def _flops_per_step(config, stage: Stage, factory: state_lib.StateFactory) -> fl
         stage.components, all_mm, trained, stage.overrides)
 
 
+def _finishing(loss_fn: step_lib.LossFn, spec: pipeline.PipelineSpec) -> step_lib.LossFn:
+    """`loss_fn` on the loader's batch after `device_transforms.finish` (the crop and the
+    oracle masks the loader left to the device), when the spec asks for it."""
+    if not spec.device_transforms:
+        return loss_fn
+    finish = functools.partial(device_transforms.finish, n_slots=spec.n_slots,
+                               grid_hw=spec.grid)
+
+    def finished(model, batch, rng):
+        return loss_fn(model, finish(batch), rng)
+    return finished
+
+
 def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
     """Trains per `config` in `workdir`; returns the last logged metrics."""
     check_config(config)
@@ -426,7 +441,7 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
     _write_json(os.path.join(workdir, CONFIG_FILE), ckpt_lib.config_to_dict(config))
 
     # ---- compile, timed apart from the steps
-    step_fn = step_lib.make_train_step(factory.graphdef, stage.loss_fn, tx,
+    step_fn = step_lib.make_train_step(factory.graphdef, _finishing(stage.loss_fn, data.spec), tx,
                                        state_shardings=factory.shardings, mesh=mesh,
                                        schedule=schedule, accum_steps=tc.accum)
     bsharding = mesh_lib.batch_sharding(mesh)
