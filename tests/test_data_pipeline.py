@@ -104,7 +104,6 @@ def test_oracle_masks_fractions_and_crop():
 
 def test_per_row_crop_tables_equal_the_reference_crop():
     import jax
-    import jax.numpy as jnp
     from oat_jax.data import device_transforms as DT
     r = np.random.default_rng(4)
     imgs = r.integers(0, 256, (5, 24, 24, 3), dtype=np.uint8)

@@ -135,13 +135,16 @@ def crop_and_resize(image, box: Box, out_hw: Sequence[int], method: str = "bilin
     if method == "nearest":
         yi, yok = nearest_taps(box[0], box[2], h_in, oh)
         xi, xok = nearest_taps(box[1], box[3], w_in, ow)
-        out = xp.take(xp.take(img, yi, axis=-3), xi, axis=-2)
+        # labels: gather the 2-D map itself (numpy's take over a size-1 last axis is slow)
+        ax = -2 if labels else -3
+        out = xp.take(xp.take(image, yi, axis=ax), xi, axis=ax + 1)
+        out = out[..., None] if labels else out
     else:
         y0, y1, wy, yok = bilinear_taps(box[0], box[2], h_in, oh)
         x0, x1, wx, xok = bilinear_taps(box[1], box[3], w_in, ow)
         out = lerp_taps(img, y0, y1, wy, x0, x1, wx, xp=xp)
-    ok = (yok[:, None] & xok[None, :])[:, :, None]
-    if not ok.all():
+    if not (yok.all() and xok.all()):
+        ok = (yok[:, None] & xok[None, :])[:, :, None]
         out = xp.where(ok, out, xp.zeros_like(out))
     return out[..., 0] if labels else out
 
@@ -249,7 +252,7 @@ def slot_map(seg: np.ndarray, n_slots: int) -> np.ndarray:
     present = np.bincount(lab.ravel(), minlength=big) > 0
     lut = visual_tokens.label_slots(present, n_slots, first_object=hdf5.SEG_FIRST_OBJECT,
                                     background=hdf5.SEG_BACKGROUND, xp=np)
-    return lut.astype(np.uint8)[lab]
+    return np.take(lut.astype(np.uint8), lab)
 
 
 def crop_masks(masks: np.ndarray, box: Box, grid_hw: Sequence[int],
