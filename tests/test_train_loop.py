@@ -282,3 +282,22 @@ def test_an_input_bound_run_says_so(tmp_path, caplog, monkeypatch):
     assert len(late) == 5 and min(late) > 0.5, late
     assert caplog.text.count("input-bound:") == 1
     assert "data.num_workers=0, read_threads=1" in caplog.text
+
+
+def test_device_transforms_train_the_same_steps(tmp_path):
+    """The crop and the oracle masks in the train step (data.device_transforms) give the
+    host path's losses and accuracies, step for step (same draws, same batches)."""
+    data = tl.write_dataset(str(tmp_path / "data"), n_tasks=1)
+    rows = {}
+    for on in (False, True):
+        config = tl.tiny_config(data, steps=3, ckpt_every=3)
+        config.data.image_aug = True
+        config.data.device_transforms = on
+        wd = str(tmp_path / f"run{on}")
+        loop.train(config, wd)
+        rows[on] = [r for r in metrics_lib.read_jsonl(os.path.join(wd, metrics_lib.JSONL))
+                    if "loss" in r]
+    assert [r["step"] for r in rows[True]] == [1, 2, 3]
+    for a, b in zip(rows[False], rows[True]):
+        for k in ("loss", "action_accuracy", "l1", "grad_norm"):
+            np.testing.assert_allclose(b[k], a[k], rtol=1e-5, err_msg=k)
