@@ -447,8 +447,9 @@ class Driver:
     """One call: dataset, then train + eval per run, within the budget."""
 
     def __init__(self, exp: Experiment, budget: Budget, allow_partial: bool = False,
-                 prune: bool = False):
+                 prune: bool = False, train_first: bool = False):
         self.exp, self.budget, self.allow_partial, self.prune = exp, budget, allow_partial, prune
+        self.train_first = train_first
         self.env = dict(os.environ, PYTHONUNBUFFERED="1")
         if exp.cache_dir:
             self.env.setdefault("JAX_COMPILATION_CACHE_DIR", exp.cache_dir)
@@ -630,20 +631,29 @@ class Driver:
     def run(self) -> None:
         if not self.dataset():
             return
-        for run in self.exp.runs:
-            self.stopped = self.stopped or self.budget.left() <= 0
-            if self.stopped:
-                left = self.work_left(run)
-                if left:
-                    if self.exp.steps not in saved_steps(self.exp.workdir(run)):
-                        self.status[run.name]["train"] = "skipped"
-                    self.skip(run, left, "time budget spent")
-                continue
-            self.train(run)
-            self.evaluate(run)   # whatever checkpoints exist (a failed run's too)
-            if self.prune:
-                self.prune_checkpoints(run)
-            self.stopped = self.stopped or self.train_cut
+        # Per run: train, then evaluate whatever checkpoints exist (a failed run's too);
+        # --train_first: every run's training before any evaluation.
+        phases = ((self.train, self.evaluate_and_prune),)
+        if self.train_first:
+            phases = ((self.train,), (self.evaluate_and_prune,))
+        for phase in phases:
+            for run in self.exp.runs:
+                self.stopped = self.stopped or self.budget.left() <= 0
+                if self.stopped:
+                    left = self.work_left(run)
+                    if left:
+                        if self.exp.steps not in saved_steps(self.exp.workdir(run)):
+                            self.status[run.name]["train"] = "skipped"
+                        self.skip(run, left, "time budget spent")
+                    continue
+                for do in phase:
+                    do(run)
+                self.stopped = self.stopped or self.train_cut
+
+    def evaluate_and_prune(self, run: Run) -> None:
+        self.evaluate(run)
+        if self.prune:
+            self.prune_checkpoints(run)
 
     def prune_checkpoints(self, run: Run) -> None:
         """Deletes the run's evaluated checkpoints except its newest (what a resume needs)."""
@@ -801,6 +811,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--allow_partial", action="store_true",
                    help="start a run's training when only part of it fits the budget (its "
                         "checkpoints let the next call on this machine go on)")
+    p.add_argument("--train_first", action="store_true",
+                   help="train every run before evaluating any (a short budget then buys "
+                        "the accuracy-vs-wall-time comparison first)")
     p.add_argument("--prune_checkpoints", action="store_true",
                    help="delete a run's evaluated checkpoints but its newest (sim_small: "
                         "~0.6 GB each with the optimizer state)")
@@ -841,7 +854,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         return {}
     os.makedirs(exp.out, exist_ok=True)
     record_call(exp, argv)
-    driver = Driver(exp, budget, args.allow_partial, args.prune_checkpoints)
+    driver = Driver(exp, budget, args.allow_partial, args.prune_checkpoints, args.train_first)
     done = driver.done_evals()
     for run in exp.runs:
         driver.say(f"{run.name}: trained to {max(saved_steps(exp.workdir(run)), default=0)}/"

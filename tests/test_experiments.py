@@ -230,6 +230,27 @@ def test_driver_validates_before_running(tmp_path, capsys):
             sim_claims.main(base + bad + ["--dry_run"])
 
 
+def test_train_first_orders_every_training_before_any_eval(tmp_path):
+    """The phases only: each run's train and eval are recorded, not run."""
+    base = ["--config=configs/tiny.py", "--variants=patches,oat", "--seeds=0", "--steps=4",
+            "--eval_every=2", f"--out={tmp_path / 'x'}", "--tasks=spatial/0"]
+    order = {}
+    for first in (False, True):
+        args = sim_claims.parse_args(base + (["--train_first"] if first else []))
+        driver = sim_claims.Driver(sim_claims.build_experiment(args),
+                                   sim_claims.Budget(None, 0.0), train_first=args.train_first)
+        calls = []
+        driver.dataset = lambda: True
+        driver.train = lambda run: calls.append(("train", run.name))
+        driver.evaluate = lambda run: calls.append(("eval", run.name))
+        driver.run()
+        order[first] = calls
+    assert order[False] == [("train", "patches-s0"), ("eval", "patches-s0"),
+                            ("train", "oat-s0"), ("eval", "oat-s0")]
+    assert order[True] == [("train", "patches-s0"), ("train", "oat-s0"),
+                           ("eval", "patches-s0"), ("eval", "oat-s0")]
+
+
 def test_deadline_stop_is_a_sigint_even_when_the_driver_ignores_it(tmp_path):
     """A driver started with `nohup ... &` ignores SIGINT; its child must not inherit that,
     or the stop at the deadline skips train.py's clean shutdown and ends in SIGKILL."""
