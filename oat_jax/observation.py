@@ -13,8 +13,8 @@ labels (`SceneInfo.geom_object`: 0 background, 1 gripper, 2 + i object i) throug
 resize / crop (nearest); the keypoint is the env's projected TCP (`State.gripper_px`),
 scaled and cropped like the image, valid if visible and inside the image.
 
-The jnp crop ops replicate `data/transforms.py`'s numpy references operation for operation
-(tested equal), so a crop-augmented model sees at eval the pixels its eval crop gives.
+The jnp crop ops are `data/transforms.py`'s numpy references run under jnp (tested equal),
+so a crop-augmented model sees at eval the pixels its eval crop gives.
 """
 
 from __future__ import annotations
@@ -135,46 +135,17 @@ def obs_spec_from_config(config, meta: dict | None = None, *,
 
 
 # ---------------------------------------------------------------- jnp image transforms
-def _nearest_table(box: transforms.Box, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Flat source index and in-box flag of every output pixel of a nearest crop, taken
-    from the numpy reference itself (cropping an index image)."""
-    h, w = hw
-    index = np.arange(h * w, dtype=np.int64).reshape(h, w)
-    src = transforms.crop_and_resize(index, box, hw, method="nearest")
-    ok = transforms.crop_and_resize(np.ones((h, w), np.uint8), box, hw, method="nearest")
-    return src.reshape(-1), ok.reshape(-1).astype(bool)
-
-
 def crop_labels(labels: jax.Array, box: transforms.Box) -> jax.Array:
     """`transforms.crop_and_resize(seg, box, (H, W), 'nearest')` for `(B, H, W)` labels."""
-    b, h, w = labels.shape
-    src, ok = _nearest_table(box, (h, w))
-    out = jnp.where(jnp.asarray(ok), labels.reshape(b, h * w)[:, src], 0)
-    return out.reshape(b, h, w).astype(labels.dtype)
-
-
-def _taps(lo: float, hi: float, n: int):
-    """Static bilinear taps of `transforms.crop_and_resize` along one axis of length n."""
-    c = transforms._sample_coords(lo, hi, n, n)
-    ok = (c >= 0) & (c <= n - 1)
-    i0 = np.clip(np.floor(c), 0, n - 1).astype(np.int32)
-    i1 = np.clip(np.ceil(c), 0, n - 1).astype(np.int32)
-    return i0, i1, (c - np.floor(c)).astype(np.float32), ok
+    hw = labels.shape[1:]
+    return transforms.crop_and_resize(labels[..., None], box, hw, method="nearest",
+                                      xp=jnp)[..., 0]
 
 
 def crop_resize(x: jax.Array, box: transforms.Box) -> jax.Array:
     """`transforms.crop_and_resize(x, box, (H, W))` (bilinear, TF's sampling, output size =
-    input size) for `(B, H, W, C)`, float32, with the reference's operations in its order."""
-    _, h, w, _ = x.shape
-    y0, y1, wy, yok = _taps(box[0], box[2], h)
-    x0, x1, wx, xok = _taps(box[1], box[3], w)
-    f = x.astype(jnp.float32)
-    wx, wy = wx[None, None, :, None], wy[None, :, None, None]
-    r0, r1 = f[:, y0], f[:, y1]
-    top = r0[:, :, x0] + (r0[:, :, x1] - r0[:, :, x0]) * wx
-    bottom = r1[:, :, x0] + (r1[:, :, x1] - r1[:, :, x0]) * wx
-    out = top + (bottom - top) * wy
-    return jnp.where(jnp.asarray(yok[:, None] & xok[None, :])[None, :, :, None], out, 0.0)
+    input size) for `(B, H, W, C)`, float32: the reference's own operations under jnp."""
+    return transforms.crop_and_resize(x, box, x.shape[1:3], xp=jnp)
 
 
 def crop_image(images: jax.Array, box: transforms.Box) -> jax.Array:
