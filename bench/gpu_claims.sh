@@ -31,7 +31,8 @@ DATA="('data/sim20',)"
 EVAL="--seeds=0 --steps=$STEPS --eval_every=$EVERY --episodes_per_task=5 \
   --suites=spatial,object,goal,long --eval_batch_size=200"
 stage claims $((CLAIMS_S + 15)) python experiments/sim_claims.py --config="$CONFIG" \
-  --variants=oat,patches $EVAL --out="runs/claims_$NAME" --time_budget_s="$CLAIMS_S" --allow_partial --train_first \
+  --variants=oat,patches $EVAL --out="runs/claims_$NAME" --time_budget_s="$CLAIMS_S" \
+  --allow_partial --train_first \
   --set "data.paths=$DATA" --set data.generate.demos_per_task=20 \
   --set data.generate.batch_size=400 --set data.generate.videos=False
 H="--config.data.paths=$DATA --config.data.generate.enabled=False --config.train.steps=$HSTEPS \

@@ -441,7 +441,8 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
     _write_json(os.path.join(workdir, CONFIG_FILE), ckpt_lib.config_to_dict(config))
 
     # ---- compile, timed apart from the steps
-    step_fn = step_lib.make_train_step(factory.graphdef, _finishing(stage.loss_fn, data.spec), tx,
+    loss_fn = _finishing(stage.loss_fn, data.spec)
+    step_fn = step_lib.make_train_step(factory.graphdef, loss_fn, tx,
                                        state_shardings=factory.shardings, mesh=mesh,
                                        schedule=schedule, accum_steps=tc.accum)
     bsharding = mesh_lib.batch_sharding(mesh)
