@@ -7,8 +7,9 @@ ids (`transforms.slot_map`). `finish` then does the per-pixel work on the accele
 bilinear crop (`transforms.lerp_taps`, TF's order of operations) and the soft masks
 (`visual_tokens.label_masks`). Same random draws, same values as the host path
 (`data.device_transforms=False`): tests/test_data_pipeline.py checks them equal. Why: on the
-host these two cost ~2 of sim_256's ~4.8 ms per oat sample (BENCHMARKS.md), which bound
-its GPU step.
+host they are about half the loader's time per sample (sim_256's oat samples: 2.0-2.5 ms ->
+1.2-1.3 ms on one CPU thread, BENCHMARKS.md), and session 29's GPU runs waited for the
+loader. On the GPU they are a gather and a one-hot mean, a rounding error beside the step.
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ from oat_jax.data import hdf5
 from oat_jax.data import transforms
 
 Batch = dict[str, jax.Array]
-HOST_KEYS = ("crop_y", "crop_x", "crop_w", "slot_map")   # what finish consumes
 
 
 def crop_images(images: jax.Array, crop_y: jax.Array, crop_x: jax.Array,
@@ -57,4 +57,4 @@ def finish(batch: Batch, *, n_slots: int, grid_hw: Sequence[int]) -> Batch:
     return out
 
 
-__all__ = ["finish", "crop_images", "HOST_KEYS"]
+__all__ = ["finish", "crop_images"]
