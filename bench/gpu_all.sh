@@ -22,6 +22,9 @@ TT="python bench/train_throughput.py --isolate=false --time_budget_s=0 --paralle
 # --profile_steps: each row also says where the device time went (bench/trace_summary.py).
 stage train7b 260 $TT --sizes=7b --tokenizers=oat,patches --modes=lora --batches=16,32,64 \
   --profile_steps=2 --out="$OUT/train.jsonl"
+# The batch-16 pair alone (session 29's H200 rows), for a short call on another card.
+stage train7b16 120 $TT --sizes=7b --tokenizers=oat,patches --modes=lora --batches=16 \
+  --out="$OUT/train.jsonl"
 # configs/sim_256.py's step (the #9 claims model: 256 vs 16 tokens, 4.47x fewer FLOPs for oat).
 stage train_sim256 120 $TT --sizes=sim_256 --tokenizers=oat,patches --modes=full \
   --batches=64,256 --out="$OUT/train.jsonl"
