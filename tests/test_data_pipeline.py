@@ -210,6 +210,40 @@ def test_device_transforms_give_the_host_paths_batch(dataset, size, aug):
         assert not np.array_equal(raw["images"], want["images"])
 
 
+def test_device_crop_with_annotated_masks_and_keypoints(tmp_path):
+    """masks / keypoints 'dataset' (an annotator's): the host still crops the soft masks and
+    moves the keypoint; only the image's crop is left to the step. Same batch."""
+    import dataclasses
+    import jax
+    from oat_jax.data import device_transforms as DT
+    root = tl.write_dataset(str(tmp_path / "data"), n_tasks=1)
+    files = pipeline.open_task_files(root)
+    r = np.random.default_rng(6)
+    for f in files:
+        masks = [r.dirichlet(np.ones(7), size=(int(n), 64)).transpose(0, 2, 1).astype(np.float16)
+                 for n in f.lengths]
+        kps = [np.concatenate([r.uniform(4, 60, (int(n), 2)), np.ones((int(n), 1))], 1).astype(
+            np.float32) for n in f.lengths]
+        hdf5.append_annotations(f.path, hdf5.OBJECT_MASKS, masks)
+        hdf5.append_annotations(f.path, hdf5.GRIPPER_KP, kps)
+    files = pipeline.open_task_files(root)
+    tok = text_lib.Tokenizer.train_local(pipeline.instructions(files))
+    stats = stats_lib.compute_stats(files)
+    spec = pipeline.PipelineSpec(image_size=64, patch_size=8, masks="dataset",
+                                 keypoints="dataset", image_aug=True, max_len=48)
+    hw = pipeline.check_dataset(files, spec)
+    loaders = [pipeline.FrameLoader(files, dataclasses.replace(spec, device_transforms=on), hw,
+                                    norm_stats=stats, tokenizer=tok) for on in (False, True)]
+    (want,), _ = _batches(loaders[0], files, 1, global_batch=8)
+    (raw,), _ = _batches(loaders[1], files, 1, global_batch=8)
+    assert "crop_y" in raw and "slot_map" not in raw
+    np.testing.assert_array_equal(raw["object_masks"], want["object_masks"])   # host-cropped
+    got = jax.jit(lambda b: DT.finish(b, n_slots=7, grid_hw=spec.grid))(raw)
+    assert sorted(got) == sorted(want)
+    for k in want:
+        np.testing.assert_array_equal(np.asarray(got[k]), want[k], err_msg=k)
+
+
 def test_order_is_seeded_split_over_processes_and_resumable(dataset):
     _, files, tok, stats = dataset
     loader = _loader(files, tok, stats, image_aug=True)
