@@ -7,10 +7,14 @@
 # H100 (the issue's card: rerun the peer there too), where the oat step's time goes (frozen
 # ViTs), and latency against batch (the paper's appendix figure).
 #
-# A session's plan (chain the calls: a machine is released after 30 s idle):
-#   1, 2: STAGES=claims bash bench/gpu_claims.sh 540   # issue #9, the second call resumes
+# A session's plan (chain the calls: a machine is released after 30 s idle; session 30 got
+# none, so it is still next):
+#   1, 2: STAGES=claims bash bench/gpu_claims.sh 540   # issue #9: both trainings first
+#         (--train_first), then the evals; the second call resumes
 #   3:    STAGES="train7b train_sim256 peer frozen_vit" bash bench/gpu_all.sh
 #   4:    STAGES="latency latency_unroll" bash bench/gpu_all.sh
+# With little budget left: STAGES="train7b16 peer" (H100 rows beside the peer, ~200 s), or
+# STEPS=2000 EVERY=2000 STAGES=claims bash bench/gpu_claims.sh 290 (sim_256's two trainings).
 # bench/gpu_perf.sh and bench/gpu_sim.sh hold the fuller grids.
 set -u
 source "$(dirname "$0")/gpu_stage.sh"
