@@ -155,16 +155,8 @@ def crop_image(images: jax.Array, box: transforms.Box) -> jax.Array:
 
 def crop_masks(masks: jax.Array, box: transforms.Box, grid_hw: tuple[int, int],
                image_hw: tuple[int, int]) -> jax.Array:
-    """`transforms.crop_masks` for `(B, N, Hp*Wp)` soft masks: patch weights spread over
-    their pixels, cropped like the image, averaged back per patch, renormalised."""
-    b, n, _ = masks.shape
-    (hp, wp), (h, w) = grid_hw, image_hw
-    grid = masks.astype(jnp.float32).reshape(b, n, hp, wp).transpose(0, 2, 3, 1)
-    pixels = jnp.repeat(jnp.repeat(grid, h // hp, axis=1), w // wp, axis=2)
-    out = crop_resize(pixels, box).reshape(b, hp, h // hp, wp, w // wp, n).mean(axis=(2, 4))
-    out = out.reshape(b, hp * wp, n).transpose(0, 2, 1)
-    total = out.sum(1, keepdims=True)
-    return jnp.where(total > 0, out / jnp.where(total > 0, total, 1.0), 1.0 / n)
+    """`transforms.crop_masks` for `(B, N, Hp*Wp)` soft masks, under jnp."""
+    return transforms.crop_masks(masks, box, grid_hw, image_hw, xp=jnp)
 
 
 def crop_keypoint_affine(box: transforms.Box, hw: tuple[int, int]

@@ -255,26 +255,26 @@ def slot_map(seg: np.ndarray, n_slots: int) -> np.ndarray:
     return np.take(lut.astype(np.uint8), lab)
 
 
-def crop_masks(masks: np.ndarray, box: Box, grid_hw: Sequence[int],
-               image_hw: Sequence[int]) -> np.ndarray:
-    """Soft masks `(N, Hp*Wp)` through the image's crop.
+def crop_masks(masks, box: Box, grid_hw: Sequence[int], image_hw: Sequence[int], xp=np):
+    """Soft masks `(..., N, Hp*Wp)` through the image's crop (numpy, or jnp inside jit).
 
     Each patch's weight is spread over its pixels, the pixel maps are cropped with the
     image's box (bilinear: a convex combination, so the slots still sum to 1) and averaged
     back over each output patch, so masks and image see exactly the same crop.
+    Returns float32 `(..., N, Hp*Wp)`.
     """
-    n = masks.shape[0]
+    *lead, n, _ = masks.shape
     hp, wp = int(grid_hw[0]), int(grid_hw[1])
     h, w = int(image_hw[0]), int(image_hw[1])
     if h % hp or w % wp:
         raise ValueError(f"image {h}x{w} does not divide into the {hp}x{wp} patch grid")
-    grid = np.asarray(masks, np.float32).reshape(n, hp, wp).transpose(1, 2, 0)
-    pixels = np.repeat(np.repeat(grid, h // hp, axis=0), w // wp, axis=1)   # (H, W, N)
-    cropped = crop_and_resize(pixels, box, (h, w))
-    out = cropped.reshape(hp, h // hp, wp, w // wp, n).mean(axis=(1, 3))
-    out = out.reshape(hp * wp, n).T
-    total = out.sum(0, keepdims=True)
-    return np.where(total > 0, out / np.where(total > 0, total, 1), 1.0 / n).astype(np.float32)
+    grid = xp.moveaxis(xp.asarray(masks).astype(xp.float32).reshape(*lead, n, hp, wp), -3, -1)
+    pixels = xp.repeat(xp.repeat(grid, h // hp, axis=-3), w // wp, axis=-2)   # (..., H, W, N)
+    cropped = crop_and_resize(pixels, box, (h, w), xp=xp)
+    out = cropped.reshape(*lead, hp, h // hp, wp, w // wp, n).mean(axis=(-4, -2))
+    out = xp.moveaxis(out.reshape(*lead, hp * wp, n), -1, -2)
+    total = out.sum(-2, keepdims=True)
+    return xp.where(total > 0, out / xp.where(total > 0, total, 1), 1.0 / n).astype(xp.float32)
 
 
 def keypoint_valid(xy: np.ndarray, visible: bool | np.ndarray, hw: Sequence[int]) -> np.ndarray:
