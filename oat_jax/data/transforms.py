@@ -242,7 +242,7 @@ def slot_map(seg: np.ndarray, n_slots: int) -> np.ndarray:
     """Each pixel's slot under `oracle_masks`, `(H, W)` uint8: `label_masks` of this map
     (as labels < n_slots) equals `oracle_masks(seg)`, so the train step can make the masks
     from 1 byte per pixel (`device_transforms.finish`) while the slot order, which depends on
-    the objects visible in the whole frame, is settled here."""
+    the objects visible in this (cropped) frame, is settled here on the host."""
     if n_slots < 2:
         raise ValueError(f"oracle masks need n_slots >= 2 (background, gripper); got {n_slots}")
     lab = np.asarray(seg)
