@@ -150,7 +150,7 @@ def crop_resize(x: jax.Array, box: transforms.Box) -> jax.Array:
 
 def crop_image(images: jax.Array, box: transforms.Box) -> jax.Array:
     """`to_uint8(crop_and_resize(image, box))` for `(B, H, W, 3) uint8` (round half up)."""
-    return jnp.clip(jnp.floor(crop_resize(images, box) + 0.5), 0, 255).astype(jnp.uint8)
+    return transforms.to_uint8(crop_resize(images, box), xp=jnp)
 
 
 def crop_masks(masks: jax.Array, box: transforms.Box, grid_hw: tuple[int, int],

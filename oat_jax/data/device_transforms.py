@@ -4,7 +4,7 @@ The loader (`pipeline.FrameLoader`) still draws every random crop and does the c
 (reading, resizing, the keypoint, the slot of each object); it sends the uncropped image
 with its crop's sampling tables (`transforms.crop_tables`) and the cropped label map as slot
 ids (`transforms.slot_map`). `finish` then does the per-pixel work on the accelerator: the
-bilinear crop (`transforms.lerp_taps`, TF's order of operations) and the soft masks
+bilinear crop (`transforms.lerp_taps` on each row's taps, TF's order of operations) and the soft masks
 (`visual_tokens.label_masks`). Same random draws, same values as the host path
 (`data.device_transforms=False`): tests/test_data_pipeline.py checks them equal. Why: on the
 host they are about half the loader's time per sample (sim_256's oat samples: 2.0-2.5 ms ->
@@ -37,9 +37,9 @@ def crop_images(images: jax.Array, crop_y: jax.Array, crop_x: jax.Array,
     Returns:
       `(B, n, n, 3)` uint8.
     """
-    out = transforms.lerp_taps(images, crop_y[:, 0], crop_y[:, 1], crop_w[:, 0],
-                               crop_x[:, 0], crop_x[:, 1], crop_w[:, 1], xp=jnp)
-    return jnp.clip(jnp.floor(out + 0.5), 0, 255).astype(jnp.uint8)
+    def one(image, y, x, w):   # one row's taps: the reference's own lerp
+        return transforms.lerp_taps(image, y[0], y[1], w[0], x[0], x[1], w[1], xp=jnp)
+    return transforms.to_uint8(jax.vmap(one)(images, crop_y, crop_x, crop_w), xp=jnp)
 
 
 def finish(batch: Batch, *, n_slots: int, grid_hw: Sequence[int]) -> Batch:

@@ -239,16 +239,14 @@ class FrameLoader(grain.transforms.RandomMap):
                 seg = T.resize_labels(f.read(di, hdf5.AGENTVIEW_SEG, t), out_hw)
                 if box != T.FULL_BOX:
                     seg = T.crop_and_resize(seg, box, out_hw, method="nearest")
-                if spec.device_transforms:
+                if spec.device_transforms:   # the masks are made in the train step
                     sample["slot_map"] = T.slot_map(seg, spec.n_slots)
-                    masks = None
                 else:
-                    masks = T.oracle_masks(seg, spec.n_slots, spec.grid)
+                    sample["object_masks"] = T.oracle_masks(seg, spec.n_slots, spec.grid)
             else:
                 masks = np.asarray(f.read(di, hdf5.OBJECT_MASKS, t), np.float32)
                 if box != T.FULL_BOX:
                     masks = T.crop_masks(masks, box, spec.grid, out_hw)
-            if masks is not None:
                 sample["object_masks"] = masks
 
         if spec.wants_keypoints:

@@ -84,31 +84,16 @@ def nearest_taps(lo: float, hi: float, n_in: int, n_out: int) -> tuple[np.ndarra
 
 
 def lerp_taps(image, y0, y1, wy, x0, x1, wx, xp=np):
-    """Bilinear samples of `(..., H, W, C)` at the taps, float32 `(..., oh, ow, C)`.
-
-    Taps are `(oh,)` / `(ow,)` arrays, or `(B, oh)` / `(B, ow)` for a `(B, H, W, C)` batch
-    with its own crop per row (`device_transforms`). TF's order of operations (x, then y),
-    so numpy and jnp give the same float32 values."""
+    """Bilinear samples of `(..., H, W, C)` at the taps (`(oh,)` / `(ow,)` arrays from
+    `bilinear_taps`), float32 `(..., oh, ow, C)`. TF's order of operations (x, then y), so
+    numpy and jnp give the same float32 values."""
     f = xp.asarray(image).astype(xp.float32)
-    if np.ndim(y0) == 2:   # (B, H, W, C), taps (B, n): row b gathers its own taps
-        def rows(a, i):
-            return xp.take_along_axis(a, i[:, :, None, None], axis=1)
-
-        def cols(a, i):
-            return xp.take_along_axis(a, i[:, None, :, None], axis=2)
-        wy, wx = wy[:, :, None, None], wx[:, None, :, None]
-    else:
-        def rows(a, i):
-            return xp.take(a, i, axis=-3)
-
-        def cols(a, i):
-            return xp.take(a, i, axis=-2)
-        wy, wx = wy[:, None, None], wx[None, :, None]
+    wy, wx = wy[:, None, None], wx[None, :, None]
 
     def lerp_x(r):
-        left = cols(r, x0)
-        return left + (cols(r, x1) - left) * wx
-    top, bottom = lerp_x(rows(f, y0)), lerp_x(rows(f, y1))
+        left = xp.take(r, x0, axis=-2)
+        return left + (xp.take(r, x1, axis=-2) - left) * wx
+    top, bottom = lerp_x(xp.take(f, y0, axis=-3)), lerp_x(xp.take(f, y1, axis=-3))
     return top + (bottom - top) * wy
 
 
@@ -169,8 +154,7 @@ def center_crop(images, scale: float = 0.9, xp=np):
     policy): the centred box of area `scale`, resized back to (H, W), rounded to uint8.
     Apply it at evaluation exactly when the policy was trained with `data.image_aug`."""
     h, w = images.shape[-3], images.shape[-2]
-    out = crop_and_resize(images, center_crop_box(scale), (h, w), xp=xp)
-    return xp.clip(xp.floor(out + 0.5), 0, 255).astype(xp.uint8)
+    return to_uint8(crop_and_resize(images, center_crop_box(scale), (h, w), xp=xp), xp=xp)
 
 
 def crop_keypoint(xy: np.ndarray, box: Box, in_hw: Sequence[int],
@@ -210,9 +194,11 @@ def resize_labels(seg: np.ndarray, out_hw: Sequence[int]) -> np.ndarray:
     return cv2.resize(seg, (int(out_hw[1]), int(out_hw[0])), interpolation=cv2.INTER_NEAREST)
 
 
-def to_uint8(image: np.ndarray) -> np.ndarray:
-    """Float pixel values in [0, 255] -> uint8, rounding half up (TF's convert_image_dtype)."""
-    return np.clip(np.floor(np.asarray(image, np.float32) + 0.5), 0, 255).astype(np.uint8)
+def to_uint8(image, xp=np):
+    """Float pixel values in [0, 255] -> uint8, rounding half up (TF's convert_image_dtype);
+    numpy, or jnp inside jit."""
+    f = xp.asarray(image).astype(xp.float32)
+    return xp.clip(xp.floor(f + 0.5), 0, 255).astype(xp.uint8)
 
 
 # ---------------------------------------------------------------------------- labels
