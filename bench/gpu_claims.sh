@@ -32,6 +32,10 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_
 DATA="('data/sim20',)"
 EVAL="--seeds=0 --steps=$STEPS --eval_every=$EVERY --episodes_per_task=5 \
   --suites=spatial,object,goal,long --eval_batch_size=200"
+# train.py's random init per threefry lowering (bench/init_compile.py): session 33's
+# sim_256 init compiled for 3 min 43 s with XLA's inlined hash; the kernel is now automatic.
+stage init 200 python bench/init_compile.py --config=configs/sim_small.py \
+  --lowerings=kernel,default --out="$OUT/init.jsonl"
 stage claims $((CLAIMS_S + 15)) python experiments/sim_claims.py --config="$CONFIG" \
   --variants=oat,patches $EVAL --out="runs/claims_$NAME" --time_budget_s="$CLAIMS_S" \
   --allow_partial --train_first \

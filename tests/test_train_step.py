@@ -149,3 +149,36 @@ def test_schedules_match_formulas():
         optim.make_schedule(1e-3, 10, kind="linear")
     with pytest.raises(ValueError, match="selects no parameters"):
         _setup(trainable=state_lib.trainable_filter("lora", 0))
+
+
+def test_threefry_kernel_only_on_gpu_and_for_bounded_arrays():
+    limit = state_lib.KERNEL_THREEFRY_MAX_ELEMENTS
+    small = {"a": jax.ShapeDtypeStruct((limit,), jnp.float32), "b": jnp.zeros((3, 4))}
+    big = {**small, "c": jax.ShapeDtypeStruct((limit + 1,), jnp.float32)}
+    assert state_lib.use_threefry_kernel(small, "gpu")
+    assert not state_lib.use_threefry_kernel(big, "gpu")
+    assert not state_lib.use_threefry_kernel(small, "cpu")
+    assert not state_lib.use_threefry_kernel(small, "tpu")
+
+
+def test_lower_init_threefry_kernel_reaches_the_cuda_lowering():
+    """The flag set by `jax_flag` is what the CUDA lowering reads (lowered for CUDA on this
+    CPU machine), and it is back to its old value after, also when the block raises."""
+    name = "jax_threefry_gpu_kernel_lowering"
+    old = getattr(jax.config, name)
+    draw = jax.jit(lambda k: jax.random.normal(k, (4, 8)))
+    texts = {}
+    for on in (False, True):
+        with state_lib.jax_flag(name, on):
+            texts[on] = draw.trace(jax.random.PRNGKey(0)).lower(
+                lowering_platforms=("cuda",)).as_text()
+    assert "cu_threefry2x32_ffi" in texts[True] and "cu_threefry2x32_ffi" not in texts[False]
+    with pytest.raises(RuntimeError), state_lib.jax_flag(name, not old):
+        assert getattr(jax.config, name) == (not old)
+        raise RuntimeError
+    assert getattr(jax.config, name) == old
+    # StateFactory.init on CPU: the auto choice is XLA's own lowering (no kernel call).
+    f, st, _ = _setup()
+    lowered = f.lower_init(jax.random.PRNGKey(0), jax.random.PRNGKey(1))
+    assert "threefry2x32_ffi" not in lowered.as_text()
+    assert getattr(jax.config, name) == old

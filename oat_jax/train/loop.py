@@ -359,7 +359,9 @@ def _restore_or_init(config, workdir: str, factory: state_lib.StateFactory,
     step = tc.resume_step if tc.resume_step >= 0 else ckpt.latest_step()
     if step is None:
         key = jax.random.PRNGKey(config.seed)
+        t0 = time.perf_counter()
         state = factory.init(jax.random.fold_in(key, 0), jax.random.fold_in(key, 1))
+        logging.info("initialised the state in %.1fs", time.perf_counter() - t0)
         if tc.init_from:
             state = load_pretrained(state, tc.init_from, tuple(tc.init_allow_missing))
         return state

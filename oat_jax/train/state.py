@@ -15,7 +15,8 @@ jitted, sharded, donated and checkpointed as arrays.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import contextlib
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import jax
@@ -30,6 +31,13 @@ ModelFn = Callable[[nnx.Rngs], nnx.Module]
 # XLA options for programs whose speed does not matter (CPU): compile several times faster.
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 TRAINABLE_KINDS = ("auto", "all", "lora")
+# XLA's GPU backend inlines an unrolled threefry hash into every random draw; an init has
+# one draw per parameter array, and for configs/sim_256.py's unrolled layers compiling them
+# took 3 min 43 s on an H100 (session 33). jaxlib's threefry CUDA kernel (JAX's own option,
+# the same bits) compiles as one call per draw but materialises ~6 uint32 copies of the
+# drawn array, so it is used only while the largest array keeps that transient small
+# (2**27 elements: 3 GiB; a scanned 7B's stacked MLP weights, 1.4e9, draw the XLA way).
+KERNEL_THREEFRY_MAX_ELEMENTS = 2**27
 
 
 class TrainState(struct.PyTreeNode):
@@ -90,6 +98,24 @@ def merge_model(graphdef: nnx.GraphDef, state: TrainState) -> nnx.Module:
     return nnx.merge(graphdef, state.params, state.frozen, state.mutable)
 
 
+def use_threefry_kernel(tree, backend: str) -> bool:
+    """Whether `tree`'s random init should draw with jaxlib's threefry GPU kernel (see
+    KERNEL_THREEFRY_MAX_ELEMENTS): on GPU, when no array is larger than that."""
+    sizes = [x.size for x in jax.tree.leaves(tree)]
+    return backend == "gpu" and max(sizes, default=0) <= KERNEL_THREEFRY_MAX_ELEMENTS
+
+
+@contextlib.contextmanager
+def jax_flag(name: str, value: Any) -> Iterator[None]:
+    """`jax.config.update(name, value)` for the block; the old value is restored after."""
+    old = getattr(jax.config, name)
+    jax.config.update(name, value)
+    try:
+        yield
+    finally:
+        jax.config.update(name, old)
+
+
 def _cast_floats(tree, dtype):
     if dtype is None:
         return tree
@@ -134,9 +160,17 @@ class StateFactory:
                           frozen=_cast_floats(frozen, self.frozen_dtype), mutable=mutable,
                           opt_state=self.tx.init(params), rng=train_rng)
 
+    def lower_init(self, init_rng: jax.Array, train_rng: jax.Array,
+                   threefry_kernel: bool | None = None) -> jax.stages.Lowered:
+        """The jitted init, lowered; `threefry_kernel` None picks by `use_threefry_kernel`."""
+        if threefry_kernel is None:
+            threefry_kernel = use_threefry_kernel(self.abstract, jax.default_backend())
+        with jax_flag("jax_threefry_gpu_kernel_lowering", threefry_kernel):
+            return jax.jit(self._init, out_shardings=self.shardings).lower(init_rng, train_rng)
+
     def init(self, init_rng: jax.Array, train_rng: jax.Array) -> TrainState:
         """The initial state, created directly in its shardings (never whole on one device)."""
-        lowered = jax.jit(self._init, out_shardings=self.shardings).lower(init_rng, train_rng)
+        lowered = self.lower_init(init_rng, train_rng)
         # A one-off program: on CPU, unoptimised code compiles ~4x faster and the RNG bits
         # (integer threefry) are the same.
         opts = FAST_COMPILE if jax.default_backend() == "cpu" else None

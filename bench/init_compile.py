@@ -1,0 +1,119 @@
+"""Compile and run time of train.py's jitted random init, per threefry lowering.
+
+    python bench/init_compile.py --config=configs/sim_256.py --lowerings=kernel,default \
+        --out=init.jsonl
+
+Builds the init exactly as train.py does (the config's model, trainable filter, optimizer,
+mesh and `StateFactory`) and, for each --lowerings entry, lowers it with
+`jax_threefry_gpu_kernel_lowering` on ('kernel': jaxlib's threefry CUDA kernel) or off
+('default': XLA's inlined hash), compiles it with the persistent compilation cache off and
+runs it. With both lowerings, the two states are compared bit for bit (they should be equal:
+one hash, two implementations). On CPU the flag changes nothing (JAX's CPU lowering ignores
+it). Session 33 saw the default lowering of configs/sim_256.py's init compile for 3 min 43 s
+on an H100 inside train.py (`oat_jax/train/state.py`, KERNEL_THREEFRY_MAX_ELEMENTS).
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+from absl import app, flags
+from ml_collections import config_flags
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from oat_jax.train import loop, optim  # noqa: E402
+from oat_jax.train import mesh as mesh_lib  # noqa: E402
+from oat_jax.train import state as state_lib  # noqa: E402
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "training config", lock_config=True)
+flags.DEFINE_list("lowerings", ["kernel", "default"], "subset of kernel,default")
+flags.DEFINE_string("out", "", "append JSON lines here")
+FLAGS = flags.FLAGS
+LOWERINGS = {"kernel": True, "default": False}
+
+
+def make_factory(config) -> state_lib.StateFactory:
+    """train.py's `StateFactory` for `config` (no data: the VLA keeps `model.vocab_size`,
+    whose 0 means the LLM variant's own vocabulary rather than a local tokenizer's)."""
+    if config.stage == "vla":
+        from oat_jax.models import vla as vla_lib
+        vcfg = loop.vla_config(config)
+        model_fn = lambda rngs: vla_lib.build_vla(vcfg, seed=config.seed)  # noqa: E731
+        trainable = (vla_lib.trainable_filter(vcfg) if config.train.trainable == "auto" else
+                     state_lib.trainable_filter(config.train.trainable, vcfg.lora_rank))
+    else:
+        stage = {"objects": loop._objects_stage, "gripper": loop._gripper_stage}[config.stage](
+            config)
+        model_fn, trainable = stage.model_fn, stage.trainable
+    tc = config.train
+    tx, _ = optim.from_config(tc)
+    return state_lib.StateFactory(model_fn, tx, mesh_lib.make_mesh(tc.mesh.data, tc.mesh.fsdp),
+                                  trainable=trainable, frozen_dtype=tc.frozen_dtype or None,
+                                  fsdp_min_size_mb=tc.fsdp_min_size_mb)
+
+
+def time_init(factory: state_lib.StateFactory, kernel: bool, seed: int = 0):
+    """(row of seconds, the initial state) for one lowering."""
+    k0, k1 = jax.random.fold_in(jax.random.PRNGKey(seed), 0), jax.random.PRNGKey(seed + 1)
+    t0 = time.perf_counter()
+    lowered = factory.lower_init(k0, k1, threefry_kernel=kernel)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    state = jax.block_until_ready(compiled(k0, k1))
+    t3 = time.perf_counter()
+    custom = lowered.as_text().count("threefry2x32_ffi")
+    return dict(lower_s=t1 - t0, compile_s=t2 - t1, run_s=t3 - t2,
+                kernel_calls=custom), state
+
+
+def same_bits(a, b) -> bool:
+    """Whether two pytrees of arrays are equal bit for bit (NaNs included)."""
+    def eq(x, y):
+        if x.dtype != y.dtype or x.shape != y.shape:
+            return False
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            width = {2: jnp.uint16, 4: jnp.uint32, 8: jnp.uint64}[x.dtype.itemsize]
+            x, y = jax.lax.bitcast_convert_type(x, width), jax.lax.bitcast_convert_type(y, width)
+        return bool(jnp.array_equal(x, y))
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(eq(x, y) for x, y in zip(la, lb))
+
+
+def main(argv):
+    del argv
+    bad = set(FLAGS.lowerings) - set(LOWERINGS)
+    if bad:
+        raise app.UsageError(f"--lowerings: unknown {sorted(bad)}; choose from {sorted(LOWERINGS)}")
+    jax.config.update("jax_enable_compilation_cache", False)  # time the real compile
+    config = _CONFIG.value
+    factory = make_factory(config)
+    leaves = jax.tree.leaves(factory.abstract)
+    base = dict(config=config_flags.get_config_filename(FLAGS["config"]), stage=config.stage, backend=jax.default_backend(),
+                device=jax.devices()[0].device_kind, jax=jax.__version__, leaves=len(leaves),
+                largest=max(x.size for x in leaves),
+                auto=state_lib.use_threefry_kernel(factory.abstract, jax.default_backend()))
+    rows, states = [], {}
+    for name in FLAGS.lowerings:
+        times, states[name] = time_init(factory, LOWERINGS[name])
+        rows.append({**base, "lowering": name, **times})
+        print(f"{name:8s} lower {times['lower_s']:6.1f} s  compile {times['compile_s']:7.1f} s  "
+              f"run {times['run_s']:6.2f} s  ({times['kernel_calls']} kernel calls)", flush=True)
+    if len(states) == 2:
+        equal = same_bits(states["kernel"], states["default"])
+        for r in rows:
+            r["same_bits"] = equal
+        print("kernel and default states bit-identical:", equal)
+    if FLAGS.out:
+        with open(FLAGS.out, "a") as f:
+            for r in rows:
+                f.write(json.dumps(r) + "\n")
+
+
+if __name__ == "__main__":
+    flags.mark_flag_as_required("config")
+    app.run(main)
