@@ -7,7 +7,7 @@ steps + de-tokenisation), random bf16 weights, inputs already on the device, med
 `--iters` runs after warm-up. Masks and keypoints are given (the object model and detector
 are timed separately by their own benchmark). The memory floor is the bytes of weights one
 action must read (the ViTs and projector once, the LLM once for the prefill and once per
-decode step) over the measured device-to-device copy bandwidth. Prints one table.
+decode step) over the device's measured read bandwidth. Prints one table.
 """
 
 from __future__ import annotations
@@ -31,17 +31,21 @@ from oat_jax.models import vla as vla_lib
 from oat_jax.policy import Policy
 
 
-def copy_bandwidth(nbytes: int = 2 << 30) -> float:
-    """Device-to-device copy, bytes read + written per second (median of 10)."""
-    x = jnp.ones((nbytes // 4,), jnp.float32)
-    f = jax.jit(lambda a: a + 1.0)
+def read_bandwidth(nbytes: int = 4 << 30, iters: int = 10) -> float:
+    """Bytes per second the device reads in a reduction over `nbytes` of bf16 (how a
+    memory-bound decode reads its weights): the fastest of `iters` calls, so the floor it
+    gives is a lower bound. Session 33's median `a + 1` copy (read + write) measured
+    1.7-1.9 TB/s on an H100 whose batch-1 oat policy read its 96 GB at 2.0 TB/s (spec:
+    3.35), so that copy's "floor" sat above the latency it was to bound."""
+    x = jnp.ones((nbytes // 2,), jnp.bfloat16)
+    f = jax.jit(lambda a: jnp.sum(a, dtype=jnp.float32))
     f(x).block_until_ready()
-    ts = []
-    for _ in range(10):
+    best = float("inf")
+    for _ in range(iters):
         t = time.perf_counter()
         f(x).block_until_ready()
-        ts.append(time.perf_counter() - t)
-    return 2 * nbytes / float(np.median(ts))
+        best = min(best, time.perf_counter() - t)
+    return nbytes / best
 
 
 def random_state(cfg: vla_lib.VLAConfig, seed: int = 0):
@@ -102,7 +106,8 @@ def bench_one(name: str, cfg: vla_lib.VLAConfig, tok: text.Tokenizer, batches, i
             ts.append(time.perf_counter() - t)
         ms = 1e3 * float(np.median(ts))
         rows.append(dict(tokenizer=name, batch=b, ms=ms, ms_p90=1e3 * float(np.percentile(ts, 90)),
-                         actions_per_s=b / ms * 1e3, floor_ms=1e3 * floor, compile_s=compile_s,
+                         actions_per_s=b / ms * 1e3, floor_ms=1e3 * floor, read_tb_s=bw / 1e12,
+                         compile_s=compile_s,
                          visual_tokens=model_abs.num_visual_tokens,
                          decode="unrolled" if unroll_decode else "scan"))
         print(json.dumps(rows[-1]), flush=True)
@@ -157,8 +162,8 @@ def main(argv=None) -> list[dict]:
     a = p.parse_args(argv)
     print("devices:", jax.devices(), flush=True)
     tok = text.Tokenizer.train_local(["pick up the red cube and place it in the tray"])
-    bw = copy_bandwidth() if jax.default_backend() == "gpu" else 20e9
-    print(f"copy bandwidth {bw / 1e12:.2f} TB/s", flush=True)
+    bw = read_bandwidth() if jax.default_backend() == "gpu" else 20e9
+    print(f"read bandwidth {bw / 1e12:.2f} TB/s", flush=True)
     rows = []
     from oat_jax.models.llama import llama_config
     vocab = max(llama_config(a.llm).vocab_size, tok.padded_vocab_size)

@@ -25,7 +25,8 @@ from collections.abc import Sequence
 # First match wins; names are kernel names (cuBLAS / cuDNN / Triton / XLA fusions) or HLO ops.
 KINDS: tuple[tuple[str, re.Pattern], ...] = tuple((k, re.compile(p, re.I)) for k, p in (
     ("attention", r"flash|fmha|cudnn|attention|sdpa|softmax"),
-    ("matmul", r"gemm|matmul|cublas|cutlass|xmma|\bdot\b|dot[._]|triton_gemm|wgmma"),
+    # nvjet: cuBLAS's JIT-generated GEMMs (CUDA 13; "other" in session 33's H100 profiles).
+    ("matmul", r"gemm|matmul|cublas|cutlass|xmma|nvjet|\bdot\b|dot[._]|triton_gemm|wgmma"),
     ("collective", r"nccl|all-?reduce|all-?gather|reduce-?scatter|collective"),
     ("copy", r"memcpy|memset|copy|transpose"),
     ("fusion", r"fusion|loop_|input_|reduce|convert|broadcast|elementwise"),

@@ -272,23 +272,24 @@ def test_trace_summary_hand_built_trace(tmp_path):
     ev += [x(1, 7, "sm90_xmma_gemm_bf16", 0, 30), x(1, 7, "sm90_xmma_gemm_bf16", 50, 30),
            x(1, 8, "cudnn_flash_fprop", 10, 20), x(1, 7, "loop_add_fusion", 90, 10),
            x(1, 8, "memcpy_DtoD", 100, 5), x(1, 7, "mystery_kernel", 110, 10),
+           x(1, 8, "nvjet_sm90_tst_128x256_64x4_2x1_v_bz_coopA_NNN", 120, 4),
            x(1, 9, "fusion.3", 0, 500), x(2, 3, "PjitFunction", 0, 999)]
     s = ts.summarize(ev, top=3)
     assert s["processes"] == ["/device:GPU:0"]
-    assert s["busy_us"] == 30 + 30 + 20 + 10 + 5 + 10 and s["span_us"] == 120 - 0
-    assert s["kinds"] == {"matmul": 60, "attention": 20, "fusion": 10, "other": 10, "copy": 5}
+    assert s["busy_us"] == 30 + 30 + 20 + 10 + 5 + 10 + 4 and s["span_us"] == 124 - 0
+    assert s["kinds"] == {"matmul": 64, "attention": 20, "fusion": 10, "other": 10, "copy": 5}
     assert [(t["name"], t["us"], t["count"]) for t in s["top"]] == [
         ("sm90_xmma_gemm_bf16", 60, 2), ("cudnn_flash_fprop", 20, 1), ("loop_add_fusion", 10, 1)]
-    assert s["top"][0]["frac"] == pytest.approx(60 / 105)
+    assert s["top"][0]["frac"] == pytest.approx(60 / 109)
     lines = ts.table(s, steps=2).splitlines()
     assert "busy 0.05 ms per step of a 0.06 ms span (88 % busy)" in lines[0]
-    assert "| matmul | 0.03 | 57.1 % |" in lines
+    assert "| matmul | 0.03 | 58.7 % |" in lines
     import gzip
     path = tmp_path / "plugins" / "profile" / "run1" / "perfetto_trace.json.gz"
     path.parent.mkdir(parents=True)
     with gzip.open(path, "wt") as f:
         json.dump({"traceEvents": ev}, f)
-    assert ts.summarize(ts.load_events(ts.find_trace(str(tmp_path))))["busy_us"] == 105
+    assert ts.summarize(ts.load_events(ts.find_trace(str(tmp_path))))["busy_us"] == 109
     with pytest.raises(ValueError, match="no process named '/device:TPU'"):
         ts.summarize(ev, device="/device:TPU")
     with pytest.raises(FileNotFoundError, match="no perfetto_trace"):
@@ -345,3 +346,23 @@ def test_profile_steps_and_a_profiler_that_cannot_start(tmp_path, monkeypatch):
     state, prof = tt._profile(step, state, jnp.ones(4), opts, "t")
     np.testing.assert_array_equal(state, 3.0)
     assert prof == {"error": "error: RuntimeError: CUPTI could not be loaded"}
+
+
+def test_init_compile_rows_and_bit_comparison(tmp_path):
+    """bench/init_compile.py on configs/tiny.py: a row per lowering with its times and the
+    state's leaf count, both states compared bit for bit; `same_bits` on hand-built trees."""
+    import subprocess
+    out = tmp_path / "rows.jsonl"
+    subprocess.run([sys.executable, os.path.join(ROOT, "bench", "init_compile.py"),
+                    "--config=" + os.path.join(ROOT, "configs", "tiny.py"), f"--out={out}"],
+                   check=True, capture_output=True, timeout=300,
+                   env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    rows = [json.loads(line) for line in open(out)]
+    assert [r["lowering"] for r in rows] == ["kernel", "default"]
+    assert all(r["same_bits"] and r["backend"] == "cpu" and not r["auto"] for r in rows)
+    assert all(r["compile_s"] > 0 and r["kernel_calls"] == 0 and r["leaves"] > 10 for r in rows)
+    ic = _load("init_compile")
+    nan = np.array([1.0, np.nan], np.float32)
+    assert ic.same_bits({"a": nan, "b": np.arange(3)}, {"a": nan.copy(), "b": np.arange(3)})
+    assert not ic.same_bits({"a": np.float32([0.0])}, {"a": np.float32([-0.0])})
+    assert not ic.same_bits({"a": np.zeros(2)}, {"a": np.zeros(3)})
