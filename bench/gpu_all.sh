@@ -1,20 +1,16 @@
 #!/usr/bin/env bash
-# What issue #8 still lacks after session 29, each stage under its own wall-clock cap so one
-# slow stage cannot eat the rest (caps from session 29's cold-machine times). Session 29
-# measured on an H200: 7B LoRA at batch 16 with cuDNN attention (oat 106.1, patches 43.7
-# samples/s), the torch peer (28.5-33.1 samples/s, 201 ms per action) and per-layer batch-1
-# latency (oat 40.1 ms). Left: the oat batches that fit beyond 16 with cuDNN, all of it on an
-# H100 (the issue's card: rerun the peer there too), where the oat step's time goes (frozen
-# ViTs), and latency against batch (the paper's appendix figure).
+# What issue #8 still lacks, each stage under its own wall-clock cap so one slow stage cannot
+# eat the rest. Session 33 measured on one H100 (BENCHMARKS.md): 7B LoRA at batches 16-64 with
+# cuDNN and a profile (train7b), the torch peer (peer), the frozen-ViT step (frozen_vit),
+# latency at batches 1-64 (latency) and unrolled decode (latency_unroll), sim_256's step
+# (train_sim256): 412 + 312 s in two chained calls. Left: the 1B size and 7B full
+# fine-tuning (`bench/train_throughput.py`'s H100 preset groups of both).
 #
-# A session's plan (chain the calls: a machine is released after 30 s idle; session 30 got
-# none, so it is still next):
-#   1, 2: STAGES=claims bash bench/gpu_claims.sh 540   # issue #9: both trainings first
-#         (--train_first), then the evals; the second call resumes
-#   3:    STAGES="train7b train_sim256 peer frozen_vit" bash bench/gpu_all.sh
-#   4:    STAGES="latency latency_unroll" bash bench/gpu_all.sh
-# With little budget left: STAGES="train7b16 peer" (H100 rows beside the peer, ~200 s), or
-# STEPS=2000 EVERY=2000 STAGES=claims bash bench/gpu_claims.sh 290 (sim_256's two trainings).
+# A session's plan (chain the calls: a machine is released after 30 s idle):
+#   1:    STAGES="train1b full7b" bash bench/gpu_all.sh                 # ~400 s
+#   2, 3: STAGES="init claims" bash bench/gpu_claims.sh 540             # issue #9
+# Reruns of session 33's set: STAGES="train7b peer latency" LAT_BATCHES=1,64 LAT_CAP=180
+# and STAGES="frozen_vit latency latency_unroll train_sim256" LAT_BATCHES=8,32 LAT_CAP=170.
 # bench/gpu_perf.sh and bench/gpu_sim.sh hold the fuller grids.
 set -u
 source "$(dirname "$0")/gpu_stage.sh"
@@ -33,11 +29,17 @@ stage train7b16 120 $TT --sizes=7b --tokenizers=oat,patches --modes=lora --batch
 stage train_sim256 120 $TT --sizes=sim_256 --tokenizers=oat,patches --modes=full \
   --batches=64,256 --out="$OUT/train.jsonl"
 stage peer 130 python bench/peer_torch.py --preset=h100 --out="$OUT/peer.jsonl"
+# The 1B size (SigLIP + a 1B Llama) full and LoRA, and 7B full fine-tuning with bf16 master
+# weights and remat (the preset's groups; the planner reports what does not fit).
+stage train1b 200 $TT --preset=h100 --sizes=1b --out="$OUT/train.jsonl"
+stage full7b 220 $TT --preset=h100 --sizes=7b --modes=full --out="$OUT/train.jsonl"
 # The oat step with the ViTs and projector frozen (forward only) against LoRA on them.
 FV="$TT --sizes=7b --tokenizers=oat --modes=lora --batches=32 --out=$OUT/train.jsonl"
 stage frozen_vit 200 bash -c "$FV --lora_vision=false"
 # Per-layer policy (the default): ~45-60 s of compile per (tokenizer, batch) on a 7B.
-stage latency 420 python bench/latency.py --tokenizers=oat,patches --batches=1,8,64 --iters=10 \
+# LAT_BATCHES / LAT_CAP shrink it for a short call.
+stage latency "${LAT_CAP:-420}" python bench/latency.py --tokenizers=oat,patches \
+  --batches="${LAT_BATCHES:-1,8,64}" --iters=10 \
   --out="$OUT/latency.jsonl" --plot="$OUT/latency_vs_batch.png"
 # The decode steps unrolled (sessions 28-29's 40.1 / 49.1 ms) against the scan above.
 stage latency_unroll 120 python bench/latency.py --tokenizers=oat --batches=1 --iters=10 \
