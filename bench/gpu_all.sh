@@ -9,6 +9,7 @@
 # A session's plan (chain the calls: a machine is released after 30 s idle):
 #   1:    STAGES="train1b full7b" bash bench/gpu_all.sh                 # ~400 s
 #   2, 3: STAGES="init claims" bash bench/gpu_claims.sh 540             # issue #9
+#   4:    STAGES="latency_profile unrolled7b" bash bench/gpu_all.sh     # the next levers
 # Reruns of session 33's set: STAGES="train7b peer latency" LAT_BATCHES=1,64 LAT_CAP=180
 # and STAGES="frozen_vit latency latency_unroll train_sim256" LAT_BATCHES=8,32 LAT_CAP=170.
 # bench/gpu_perf.sh and bench/gpu_sim.sh hold the fuller grids.
@@ -41,6 +42,13 @@ stage frozen_vit 200 bash -c "$FV --lora_vision=false"
 stage latency "${LAT_CAP:-420}" python bench/latency.py --tokenizers=oat,patches \
   --batches="${LAT_BATCHES:-1,8,64}" --iters=10 \
   --out="$OUT/latency.jsonl" --plot="$OUT/latency_vs_batch.png"
+# Where oat's 48.6 ms at batch 1 go (H100, session 33; floor 28.7 ms): kernels of 3 calls.
+stage latency_profile 120 python bench/latency.py --tokenizers=oat --batches=1 --iters=10 \
+  --profile_calls=3 --out="$OUT/latency_profile.jsonl"
+# The 7B oat step without the stacked layers' per-layer copies (session 33: memcpy128, 15 %
+# of the step): predicted ~40 ms less of 290 at batch 32, at a longer compile.
+stage unrolled7b 330 $TT --sizes=7b --tokenizers=oat --modes=lora --batches=32 --scan=false \
+  --profile_steps=2 --out="$OUT/train.jsonl"
 # The decode steps unrolled (sessions 28-29's 40.1 / 49.1 ms) against the scan above.
 stage latency_unroll 120 python bench/latency.py --tokenizers=oat --batches=1 --iters=10 \
   --unroll_decode --out="$OUT/latency_unroll.jsonl"

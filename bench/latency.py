@@ -30,6 +30,9 @@ from oat_jax import text
 from oat_jax.models import vla as vla_lib
 from oat_jax.policy import Policy
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import trace_summary  # noqa: E402
+
 
 def read_bandwidth(nbytes: int = 4 << 30, iters: int = 10) -> float:
     """Bytes per second the device reads in a reduction over `nbytes` of bf16 (how a
@@ -68,7 +71,8 @@ def weight_bytes(state, prefix: str) -> int:
 
 
 def bench_one(name: str, cfg: vla_lib.VLAConfig, tok: text.Tokenizer, batches, iters: int,
-              bw: float, unroll_decode: bool = False) -> list[dict]:
+              bw: float, unroll_decode: bool = False, profile_calls: int = 0,
+              profile_dir: str = "/tmp/oat_jax_trace") -> list[dict]:
     model_abs = nnx.eval_shape(lambda: vla_lib.build_vla(cfg))
     t0 = time.perf_counter()
     state = random_state(cfg)
@@ -105,11 +109,21 @@ def bench_one(name: str, cfg: vla_lib.VLAConfig, tok: text.Tokenizer, batches, i
             fn(policy.state, *args).block_until_ready()
             ts.append(time.perf_counter() - t)
         ms = 1e3 * float(np.median(ts))
+        profile = None
+        if profile_calls:  # where the device time of a call goes (bench/trace_summary.py)
+            out = os.path.join(profile_dir, f"latency_{name}_b{b}")
+            try:
+                profile = trace_summary.trace_calls(lambda: fn(policy.state, *args),
+                                                    profile_calls, out)
+                print(f"[{name} b{b}] profile of {profile_calls} calls ({out}):\n"
+                      f"{trace_summary.table(profile, profile_calls)}", flush=True)
+            except Exception as e:  # noqa: BLE001  (no CUPTI, say: the row keeps its timing)
+                profile = {"error": f"{type(e).__name__}: {e}"}
         rows.append(dict(tokenizer=name, batch=b, ms=ms, ms_p90=1e3 * float(np.percentile(ts, 90)),
                          actions_per_s=b / ms * 1e3, floor_ms=1e3 * floor, read_tb_s=bw / 1e12,
                          compile_s=compile_s,
                          visual_tokens=model_abs.num_visual_tokens,
-                         decode="unrolled" if unroll_decode else "scan"))
+                         decode="unrolled" if unroll_decode else "scan", profile=profile))
         print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -157,6 +171,10 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--unroll_decode", action="store_true",
                    help="the 6 decode steps unrolled (session 28-29 latencies) instead of "
                         "one lax.scan body (the policy's default: ~2x faster to compile)")
+    p.add_argument("--profile_calls", type=int, default=0,
+                   help="trace this many more calls per batch; the row's 'profile' says where "
+                        "the device time went (bench/trace_summary.py)")
+    p.add_argument("--profile_dir", default="/tmp/oat_jax_trace")
     p.add_argument("--out", default="")
     p.add_argument("--plot", default="", help="PNG of ms and actions/s against batch")
     a = p.parse_args(argv)
@@ -173,7 +191,7 @@ def main(argv=None) -> list[dict]:
                                 visual_tokenizer=name, dtype="bfloat16", param_dtype="bfloat16",
                                 scan_layers=a.scan_layers)
         rows += bench_one(name, cfg, tok, [int(b) for b in a.batches.split(",")], a.iters, bw,
-                          a.unroll_decode)
+                          a.unroll_decode, a.profile_calls, a.profile_dir)
     print(f"\n{'tokenizer':>10} {'batch':>5} {'ms':>8} {'p90':>8} {'act/s':>8} {'floor ms':>8}")
     for r in rows:
         print(f"{r['tokenizer']:>10} {r['batch']:>5} {r['ms']:8.2f} {r['ms_p90']:8.2f} "

@@ -20,7 +20,8 @@ import gzip
 import json
 import os
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 # First match wins; names are kernel names (cuBLAS / cuDNN / Triton / XLA fusions) or HLO ops.
 KINDS: tuple[tuple[str, re.Pattern], ...] = tuple((k, re.compile(p, re.I)) for k, p in (
@@ -104,6 +105,21 @@ def summarize(events: Sequence[dict], device: str = "/device:GPU", top: int = 25
             "kinds": dict(kinds.most_common()),
             "top": [{"name": n, "kind": kind_of(n), "us": us, "count": count[n],
                      "frac": us / busy if busy else 0.0} for n, us in total.most_common(top)]}
+
+
+def trace_calls(fn: Callable[[], Any], n: int, out: str, top: int = 15) -> dict:
+    """`summarize` of a trace (written to `out`) of `n` calls of `fn`, blocking on the last
+    result, for the device the first JAX device is (GPU, else the host); "steps": n."""
+    import jax
+    device = "/device:GPU" if jax.devices()[0].platform == "gpu" else "/host:CPU"
+    with jax.profiler.trace(out, create_perfetto_trace=True):
+        result = None
+        for _ in range(n):
+            result = fn()
+        jax.block_until_ready(result)
+    s = summarize(load_events(find_trace(out)), device, top=top)
+    s["steps"] = n
+    return s
 
 
 def table(s: dict, steps: int = 1) -> str:

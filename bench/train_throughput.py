@@ -509,22 +509,21 @@ def _profile(compiled, state, batch, opts, tag: str) -> tuple[Any, dict]:
     time went and returns (state, `trace_summary.summarize` of the trace, top 15)."""
     out = os.path.join(opts.profile_dir, "".join(c if c.isalnum() or c in "._-" else "_"
                                                  for c in tag))
-    device = "/device:GPU" if jax.devices()[0].platform == "gpu" else "/host:CPU"
+    box = [state]
+
+    def step():
+        box[0], m = compiled(box[0], batch)
+        return box[0], m
     # A profiler that cannot start (no CUPTI, say) or a trace without the device's lines
     # costs the row its profile, not its timing.
     try:
-        with jax.profiler.trace(out, create_perfetto_trace=True):
-            for _ in range(opts.profile_steps):
-                state, m = compiled(state, batch)
-            jax.block_until_ready((state, m))
-        s = trace_summary.summarize(trace_summary.load_events(trace_summary.find_trace(out)),
-                                    device, top=15)
+        s = trace_summary.trace_calls(step, opts.profile_steps, out)
     except Exception as e:  # noqa: BLE001
         if is_oom(e):
             raise
         print(f"[{tag}] no profile: {_error_status(e)}", flush=True)
-        return state, {"error": _error_status(e)}
-    s["steps"] = opts.profile_steps
+        return box[0], {"error": _error_status(e)}
+    state = box[0]
     print(f"[{tag}] profile of {opts.profile_steps} steps ({out}):\n"
           f"{trace_summary.table(s, opts.profile_steps)}", flush=True)
     return state, s

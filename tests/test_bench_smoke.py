@@ -306,7 +306,8 @@ def test_latency_tiny_rows_floor_and_plot(tmp_path):
     from oat_jax.models import vla as vla_lib
     lat = _load("latency")
     rows = lat.main(["--llm=llama-tiny-test", "--vision=vit-tiny-test", "--image_size=64",
-                     "--tokenizers=oat", "--batches=1,2", "--iters=2",
+                     "--tokenizers=oat", "--batches=1,2", "--iters=2", "--profile_calls=2",
+                     f"--profile_dir={tmp_path / 'traces'}",
                      f"--out={tmp_path / 'l.json'}", f"--plot={tmp_path / 'l.png'}"])
     assert json.load(open(tmp_path / "l.json")) == rows
     assert [(r["tokenizer"], r["batch"]) for r in rows] == [("oat", 1), ("oat", 2)]
@@ -324,6 +325,8 @@ def test_latency_tiny_rows_floor_and_plot(tmp_path):
         assert r["floor_ms"] == pytest.approx(1e3 * want, rel=1e-9)
         assert r["ms"] > 0 and r["actions_per_s"] == pytest.approx(r["batch"] / r["ms"] * 1e3)
         assert r["visual_tokens"] == 7 + 9
+        assert r["profile"]["steps"] == 2 and r["profile"]["processes"] == ["/host:CPU"]
+        assert os.path.isdir(tmp_path / "traces" / f"latency_oat_b{r['batch']}")
     png = imageio.imread(tmp_path / "l.png")
     assert png.shape[0] > 200 and png.shape[1] > 600
 
