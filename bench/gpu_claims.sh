@@ -11,10 +11,13 @@
 # session 29's first run). Session 29 (H100, sim_small): dataset 81 s; per run ~45 s of start
 # + compile, then training (oat 870, patches 1,519 samples/s at batch 64 with the old
 # loader), evals ~80 s of compile + ~11 s per checkpoint. Two chained calls of
-# `STAGES=claims bash bench/gpu_claims.sh 540` train and evaluate both at 6000 steps: both
+# `STAGES="init claims" bash bench/gpu_claims.sh 540` train and evaluate both at 6000 steps: both
 # trainings first (--train_first), the second call resumes. Since session 30 the sim configs
 # crop and make the oracle masks in the train step (data.device_transforms): the loader's
-# cost per oat sample about halves (not yet measured on a GPU). On the same warm machine (they need the first call's dataset)
+# cost per oat sample about halves. Session 33 (H100, sim_256): dataset 65 s; oat trained
+# at 2,559 samples/s (input wait 9 %), after a 3 min 43 s compile of its random init that
+# used the call (since fixed: `StateFactory.init`'s threefry kernel; stage init measures it).
+# On the same warm machine (they need the first call's dataset)
 # `STAGES="objects gripper heldout annot annotate" bash bench/gpu_claims.sh` (caps 510 s)
 # and then `STAGES=learned bash bench/gpu_claims.sh` give the full pipeline.
 #
