@@ -164,7 +164,7 @@ def test_threefry_kernel_only_on_gpu_and_for_bounded_arrays():
 def test_lower_init_threefry_kernel_reaches_the_cuda_lowering():
     """The flag set by `jax_flag` is what the CUDA lowering reads (lowered for CUDA on this
     CPU machine), and it is back to its old value after, also when the block raises."""
-    name = "jax_threefry_gpu_kernel_lowering"
+    name = state_lib.THREEFRY_KERNEL_FLAG
     old = getattr(jax.config, name)
     draw = jax.jit(lambda k: jax.random.normal(k, (4, 8)))
     texts = {}

@@ -38,6 +38,7 @@ TRAINABLE_KINDS = ("auto", "all", "lora")
 # drawn array, so it is used only while the largest array keeps that transient small
 # (2**27 elements: 3 GiB; a scanned 7B's stacked MLP weights, 1.4e9, draw the XLA way).
 KERNEL_THREEFRY_MAX_ELEMENTS = 2**27
+THREEFRY_KERNEL_FLAG = "jax_threefry_gpu_kernel_lowering"
 
 
 class TrainState(struct.PyTreeNode):
@@ -165,8 +166,11 @@ class StateFactory:
         """The jitted init, lowered; `threefry_kernel` None picks by `use_threefry_kernel`."""
         if threefry_kernel is None:
             threefry_kernel = use_threefry_kernel(self.abstract, jax.default_backend())
-        with jax_flag("jax_threefry_gpu_kernel_lowering", threefry_kernel):
-            return jax.jit(self._init, out_shardings=self.shardings).lower(init_rng, train_rng)
+        init = jax.jit(self._init, out_shardings=self.shardings)
+        if not hasattr(jax.config, THREEFRY_KERNEL_FLAG):  # a JAX without the option
+            return init.lower(init_rng, train_rng)
+        with jax_flag(THREEFRY_KERNEL_FLAG, threefry_kernel):
+            return init.lower(init_rng, train_rng)
 
     def init(self, init_rng: jax.Array, train_rng: jax.Array) -> TrainState:
         """The initial state, created directly in its shardings (never whole on one device)."""
