@@ -3,14 +3,15 @@
     python bench/init_compile.py --config=configs/sim_256.py --lowerings=kernel,default \
         --out=init.jsonl
 
-Builds the init exactly as train.py does (the config's model, trainable filter, optimizer,
-mesh and `StateFactory`) and, for each --lowerings entry, lowers it with
-`jax_threefry_gpu_kernel_lowering` on ('kernel': jaxlib's threefry CUDA kernel) or off
-('default': XLA's inlined hash), compiles it with the persistent compilation cache off and
-runs it. With both lowerings, the two states are compared bit for bit (they should be equal:
-one hash, two implementations). On CPU the flag changes nothing (JAX's CPU lowering ignores
-it). Session 33 saw the default lowering of configs/sim_256.py's init compile for 3 min 43 s
-on an H100 inside train.py (`oat_jax/train/state.py`, KERNEL_THREEFRY_MAX_ELEMENTS).
+Builds the init exactly as train.py does (`loop.stage_model` and `loop.make_factory`: the
+config's model, trainable filter and freeze, optimizer, mesh, `StateFactory`, seed) and, for
+each --lowerings entry, lowers it with `jax_threefry_gpu_kernel_lowering` on ('kernel':
+jaxlib's threefry CUDA kernel) or off ('default': XLA's inlined hash), compiles it with the
+persistent compilation cache off and runs it. With both lowerings, the two states are
+compared bit for bit (they should be equal: one hash, two implementations). On CPU the flag
+changes nothing (JAX's CPU lowering ignores it). Session 33 saw the default lowering of
+configs/sim_256.py's init compile for 3 min 43 s on an H100 inside train.py
+(`oat_jax/train/state.py`, KERNEL_THREEFRY_MAX_ELEMENTS).
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ from absl import app, flags
 from ml_collections import config_flags
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from oat_jax.train import loop, optim  # noqa: E402
+from oat_jax.train import loop  # noqa: E402
 from oat_jax.train import mesh as mesh_lib  # noqa: E402
 from oat_jax.train import state as state_lib  # noqa: E402
 
@@ -36,29 +37,10 @@ FLAGS = flags.FLAGS
 LOWERINGS = {"kernel": True, "default": False}
 
 
-def make_factory(config) -> state_lib.StateFactory:
-    """train.py's `StateFactory` for `config` (no data: the VLA keeps `model.vocab_size`,
-    whose 0 means the LLM variant's own vocabulary rather than a local tokenizer's)."""
-    if config.stage == "vla":
-        from oat_jax.models import vla as vla_lib
-        vcfg = loop.vla_config(config)
-        model_fn = lambda rngs: vla_lib.build_vla(vcfg, seed=config.seed)  # noqa: E731
-        trainable = (vla_lib.trainable_filter(vcfg) if config.train.trainable == "auto" else
-                     state_lib.trainable_filter(config.train.trainable, vcfg.lora_rank))
-    else:
-        stage = {"objects": loop._objects_stage, "gripper": loop._gripper_stage}[config.stage](
-            config)
-        model_fn, trainable = stage.model_fn, stage.trainable
-    tc = config.train
-    tx, _ = optim.from_config(tc)
-    return state_lib.StateFactory(model_fn, tx, mesh_lib.make_mesh(tc.mesh.data, tc.mesh.fsdp),
-                                  trainable=trainable, frozen_dtype=tc.frozen_dtype or None,
-                                  fsdp_min_size_mb=tc.fsdp_min_size_mb)
-
-
 def time_init(factory: state_lib.StateFactory, kernel: bool, seed: int = 0):
-    """(row of seconds, the initial state) for one lowering."""
-    k0, k1 = jax.random.fold_in(jax.random.PRNGKey(seed), 0), jax.random.PRNGKey(seed + 1)
+    """(row of seconds, the initial state) for one lowering, with train.py's keys."""
+    key = jax.random.PRNGKey(seed)
+    k0, k1 = jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
     t0 = time.perf_counter()
     lowered = factory.lower_init(k0, k1, threefry_kernel=kernel)
     t1 = time.perf_counter()
@@ -91,15 +73,17 @@ def main(argv):
         raise app.UsageError(f"--lowerings: unknown {sorted(bad)}; choose from {sorted(LOWERINGS)}")
     jax.config.update("jax_enable_compilation_cache", False)  # time the real compile
     config = _CONFIG.value
-    factory = make_factory(config)
+    tc = config.train
+    factory, _, _ = loop.make_factory(config, *loop.stage_model(config),
+                                      mesh_lib.make_mesh(tc.mesh.data, tc.mesh.fsdp))
     leaves = jax.tree.leaves(factory.abstract)
-    base = dict(config=config_flags.get_config_filename(FLAGS["config"]), stage=config.stage, backend=jax.default_backend(),
-                device=jax.devices()[0].device_kind, jax=jax.__version__, leaves=len(leaves),
-                largest=max(x.size for x in leaves),
+    base = dict(config=config_flags.get_config_filename(FLAGS["config"]), stage=config.stage,
+                backend=jax.default_backend(), device=jax.devices()[0].device_kind,
+                jax=jax.__version__, leaves=len(leaves), largest=max(x.size for x in leaves),
                 auto=state_lib.use_threefry_kernel(factory.abstract, jax.default_backend()))
     rows, states = [], {}
     for name in FLAGS.lowerings:
-        times, states[name] = time_init(factory, LOWERINGS[name])
+        times, states[name] = time_init(factory, LOWERINGS[name], config.seed)
         rows.append({**base, "lowering": name, **times})
         print(f"{name:8s} lower {times['lower_s']:6.1f} s  compile {times['compile_s']:7.1f} s  "
               f"run {times['run_s']:6.2f} s  ({times['kernel_calls']} kernel calls)", flush=True)

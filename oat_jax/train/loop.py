@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+import optax
 from flax import nnx
 from flax.nnx import traversals
 
@@ -84,16 +85,29 @@ def vla_config(config):
     return VLAConfig.from_config(d)
 
 
-def _vla_stage(config, tokenizer: text_lib.Tokenizer, norm_stats: actions_lib.NormStats
-               ) -> Stage:
+def _vla_model(config):
+    """(VLAConfig, model_fn, trainable filter) of the VLA stage."""
     from oat_jax.models import vla as vla_lib
 
     vcfg = vla_config(config)
-    action_tok = tokenizer.action_tokenizer
 
     def model_fn(rngs):
         del rngs  # build_vla seeds itself from config.seed
         return vla_lib.build_vla(vcfg, seed=config.seed)
+
+    if config.train.trainable == "auto":
+        trainable = vla_lib.trainable_filter(vcfg)
+    else:
+        trainable = state_lib.trainable_filter(config.train.trainable, vcfg.lora_rank)
+    return vcfg, model_fn, trainable
+
+
+def _vla_stage(config, tokenizer: text_lib.Tokenizer, norm_stats: actions_lib.NormStats
+               ) -> Stage:
+    from oat_jax.models import vla as vla_lib
+
+    vcfg, model_fn, trainable = _vla_model(config)
+    action_tok = tokenizer.action_tokenizer
 
     def loss_fn(model, batch, rng):
         del rng  # the VLA has no stochastic layers
@@ -106,10 +120,6 @@ def _vla_stage(config, tokenizer: text_lib.Tokenizer, norm_stats: actions_lib.No
         m["l1_unnorm"] = jnp.abs(pred - batch["actions"]).mean()
         return loss, m
 
-    if config.train.trainable == "auto":
-        trainable = vla_lib.trainable_filter(vcfg)
-    else:
-        trainable = state_lib.trainable_filter(config.train.trainable, vcfg.lora_rank)
     v = nnx.eval_shape(lambda: vla_lib.VLA(vcfg, rngs=nnx.Rngs(0))).num_visual_tokens
     comps, over = flops_lib.vla_components(vcfg, config.tokenizer.max_len, v)
     return Stage(model_fn, loss_fn, trainable, comps, over, config.tokenizer.max_len + v)
@@ -193,6 +203,28 @@ def _gripper_stage(config) -> Stage:
     comps, over = _encoder_components(config) if gcfg.use_features else ([], {})
     return Stage(model_fn, loss_fn, _plain_trainable(config), comps, over,
                  _num_patches(config))
+
+
+def stage_model(config):
+    """(model_fn, trainable filter) of `config.stage` without its data (a VLA keeps
+    `model.vocab_size`, whose 0 means the LLM variant's vocabulary, not a local tokenizer's)."""
+    if config.stage == "vla":
+        return _vla_model(config)[1:]
+    stage = {"objects": _objects_stage, "gripper": _gripper_stage}[config.stage](config)
+    return stage.model_fn, stage.trainable
+
+
+def make_factory(config, model_fn, trainable, mesh
+                 ) -> tuple[state_lib.StateFactory, optax.GradientTransformation, Any]:
+    """train.py's (StateFactory, optimizer, schedule): `train.freeze` applied to `trainable`."""
+    tc = config.train
+    tx, schedule = optim.from_config(tc)
+    if tc.freeze:
+        trainable = nnx.All(trainable, nnx.Not(state_lib.PathPrefix(*tc.freeze)))
+    factory = state_lib.StateFactory(model_fn, tx, mesh, trainable=trainable,
+                                     frozen_dtype=tc.frozen_dtype or None,
+                                     fsdp_min_size_mb=tc.fsdp_min_size_mb)
+    return factory, tx, schedule
 
 
 def _plain_trainable(config):
@@ -420,13 +452,7 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
     # ---- mesh, optimizer, (abstract) sharded state, input pipeline
     mesh = mesh_lib.make_mesh(tc.mesh.data, tc.mesh.fsdp)
     mesh_lib.local_batch_size(tc.batch_size)  # the batch must split over devices
-    tx, schedule = optim.from_config(tc)
-    trainable = stage.trainable
-    if tc.freeze:
-        trainable = nnx.All(trainable, nnx.Not(state_lib.PathPrefix(*tc.freeze)))
-    factory = state_lib.StateFactory(stage.model_fn, tx, mesh, trainable=trainable,
-                                     frozen_dtype=tc.frozen_dtype or None,
-                                     fsdp_min_size_mb=tc.fsdp_min_size_mb)
+    factory, tx, schedule = make_factory(config, stage.model_fn, stage.trainable, mesh)
     counts = factory.param_counts()
     logging.info("params: %s, mesh %s, %d processes", counts, dict(mesh.shape),
                  jax.process_count())
