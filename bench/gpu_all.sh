@@ -3,13 +3,14 @@
 # eat the rest. Session 33 measured on one H100 (BENCHMARKS.md): 7B LoRA at batches 16-64 with
 # cuDNN and a profile (train7b), the torch peer (peer), the frozen-ViT step (frozen_vit),
 # latency at batches 1-64 (latency) and unrolled decode (latency_unroll), sim_256's step
-# (train_sim256): 412 + 312 s in two chained calls. Left: the 1B size and 7B full
-# fine-tuning (`bench/train_throughput.py`'s H100 preset groups of both).
+# (train_sim256): 412 + 312 s in two chained calls. Session 34: 7B full fine-tuning
+# (full7b, 146 s) and the 1B size's full groups (train1b, cut at its 200 s cap before
+# the LoRA groups; the cap is now 320 s) in one 355 s call.
 #
 # A session's plan (chain the calls: a machine is released after 30 s idle):
-#   1:    STAGES="train1b full7b" bash bench/gpu_all.sh                 # ~400 s
-#   2, 3: STAGES="init claims" bash bench/gpu_claims.sh 540             # issue #9
-#   4:    STAGES="latency_profile unrolled7b" bash bench/gpu_all.sh     # the next levers
+#   1, 2: STAGES="init claims" bash bench/gpu_claims.sh 540             # issue #9
+#   3:    STAGES="latency_profile unrolled7b" bash bench/gpu_all.sh     # the next levers
+#   4:    STAGES=train1b_lora bash bench/gpu_all.sh                     # 1B LoRA, ~150 s
 # Reruns of session 33's set: STAGES="train7b peer latency" LAT_BATCHES=1,64 LAT_CAP=180
 # and STAGES="frozen_vit latency latency_unroll train_sim256" LAT_BATCHES=8,32 LAT_CAP=170.
 # bench/gpu_perf.sh and bench/gpu_sim.sh hold the fuller grids.
@@ -32,7 +33,9 @@ stage train_sim256 120 $TT --sizes=sim_256 --tokenizers=oat,patches --modes=full
 stage peer 130 python bench/peer_torch.py --preset=h100 --out="$OUT/peer.jsonl"
 # The 1B size (SigLIP + a 1B Llama) full and LoRA, and 7B full fine-tuning with bf16 master
 # weights and remat (the preset's groups; the planner reports what does not fit).
-stage train1b 200 $TT --preset=h100 --sizes=1b --out="$OUT/train.jsonl"
+stage train1b 320 $TT --preset=h100 --sizes=1b --out="$OUT/train.jsonl"
+# The 1B LoRA groups alone (session 34's train1b ran out before them).
+stage train1b_lora 200 $TT --preset=h100 --sizes=1b --modes=lora --out="$OUT/train.jsonl"
 stage full7b 220 $TT --preset=h100 --sizes=7b --modes=full --out="$OUT/train.jsonl"
 # The oat step with the ViTs and projector frozen (forward only) against LoRA on them.
 FV="$TT --sizes=7b --tokenizers=oat --modes=lora --batches=32 --out=$OUT/train.jsonl"
