@@ -39,8 +39,7 @@ LOWERINGS = {"kernel": True, "default": False}
 
 def time_init(factory: state_lib.StateFactory, kernel: bool, seed: int = 0):
     """(row of seconds, the initial state) for one lowering, with train.py's keys."""
-    key = jax.random.PRNGKey(seed)
-    k0, k1 = jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
+    k0, k1 = loop.init_keys(seed)
     t0 = time.perf_counter()
     lowered = factory.lower_init(k0, k1, threefry_kernel=kernel)
     t1 = time.perf_counter()

@@ -384,15 +384,20 @@ def prepare_data(config, workdir: str) -> _Data:
     return _Data(files, spec, image_hw, tok, stats)
 
 
+def init_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """(init_rng, train_rng) of a fresh run with `seed`: what `StateFactory.init` takes."""
+    key = jax.random.PRNGKey(seed)
+    return jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
+
+
 def _restore_or_init(config, workdir: str, factory: state_lib.StateFactory,
                      ckpt: ckpt_lib.Checkpointer, data_iter, stats) -> state_lib.TrainState:
     """The newest (or `train.resume_step`) checkpoint's state, else a fresh one."""
     tc = config.train
     step = tc.resume_step if tc.resume_step >= 0 else ckpt.latest_step()
     if step is None:
-        key = jax.random.PRNGKey(config.seed)
         t0 = time.perf_counter()
-        state = factory.init(jax.random.fold_in(key, 0), jax.random.fold_in(key, 1))
+        state = factory.init(*init_keys(config.seed))
         logging.info("initialised the state in %.1fs", time.perf_counter() - t0)
         if tc.init_from:
             state = load_pretrained(state, tc.init_from, tuple(tc.init_allow_missing))
