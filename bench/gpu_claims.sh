@@ -17,11 +17,20 @@
 # cost per oat sample about halves. Session 33 (H100, sim_256): dataset 65 s; oat trained
 # at 2,559 samples/s (input wait 9 %), after a 3 min 43 s compile of its random init that
 # used the call (since fixed: `StateFactory.init`'s threefry kernel; stage init measures it).
+# Session 35 (H100, sim_256): `STAGES=claims ... 520` then `... 560` trained and evaluated
+# both at 6000 steps: dataset 75 s; oat 251 s of training process (init 7.9 s, compile
+# 34 s), patches 2000 steps in the first call and the rest (277 s) in the second; evals 106
+# and 138 s. Seeds 1-2 of oat: `VARIANTS=oat SEEDS=1 STAGES=claims ... 410`, ~295 s each on
+# the warm machine. A baseline seed needs ~550 s (its training ~410 s, eval ~140 s); seeds 1
+# and 2 with the dataset ~1,260 s: chained calls of `VARIANTS=patches SEEDS=1,2 STAGES=claims
+# ... 560` until it says complete. Carry runs/claims_sim_256 (this machine's record of the
+# earlier seeds, ~2 MB) so the report on the GPU merges them.
 # On the same warm machine (they need the first call's dataset)
 # `STAGES="objects gripper heldout annot annotate" bash bench/gpu_claims.sh` (caps 510 s)
 # and then `STAGES=learned bash bench/gpu_claims.sh` give the full pipeline.
 #
-#   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000] bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
+#   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000 VARIANTS=oat,patches SEEDS=0] \
+#     bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
 set -u
 source "$(dirname "$0")/gpu_stage.sh"
 CLAIMS_S=${1:-360}; HSTEPS=${2:-1500}; STEPS=${STEPS:-6000}; EVERY=${EVERY:-2000}
@@ -33,14 +42,15 @@ case "$NAME" in  # the helpers' grid must be the VLA's (image_size / patch_size)
 esac
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 DATA="('data/sim20',)"
-EVAL="--seeds=0 --steps=$STEPS --eval_every=$EVERY --episodes_per_task=5 \
+VARIANTS=${VARIANTS:-oat,patches}; SEEDS=${SEEDS:-0}
+EVAL="--steps=$STEPS --eval_every=$EVERY --episodes_per_task=5 \
   --suites=spatial,object,goal,long --eval_batch_size=200"
 # train.py's random init per threefry lowering (bench/init_compile.py): session 33's
 # sim_256 init compiled for 3 min 43 s with XLA's inlined hash; the kernel is now automatic.
 stage init 200 python bench/init_compile.py --config=configs/sim_small.py \
   --lowerings=kernel,default --out="$OUT/init.jsonl"
 stage claims $((CLAIMS_S + 15)) python experiments/sim_claims.py --config="$CONFIG" \
-  --variants=oat,patches $EVAL --out="runs/claims_$NAME" --time_budget_s="$CLAIMS_S" \
+  --variants="$VARIANTS" --seeds="$SEEDS" $EVAL --out="runs/claims_$NAME" --time_budget_s="$CLAIMS_S" \
   --allow_partial --train_first \
   --set "data.paths=$DATA" --set data.generate.demos_per_task=20 \
   --set data.generate.batch_size=400 --set data.generate.videos=False
@@ -61,7 +71,7 @@ stage annot 60 python -m oat_jax.annotator_eval --objects="runs/objects_$NAME" \
 stage annotate 120 bash -c "rm -rf data/sim20_$NAME && cp -r data/sim20 data/sim20_$NAME \
   && python -m oat_jax.annotate --objects=runs/objects_$NAME --gripper=runs/gripper \
   --data=data/sim20_$NAME --grid=$GRID"
-stage learned 420 python experiments/sim_claims.py --config="$CONFIG" --variants=oat $EVAL \
+stage learned 420 python experiments/sim_claims.py --config="$CONFIG" --variants=oat --seeds=0 $EVAL \
   --out="runs/claims_${NAME}_learned" --time_budget_s=400 \
   --set "data.paths=('data/sim20_$NAME',)" --set data.masks=dataset \
   --set data.keypoints=dataset --set data.generate.enabled=False \
