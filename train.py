@@ -89,7 +89,12 @@ def main(argv) -> None:
         flags.FLAGS["config"])))[0]
     workdir = _WORKDIR.value or os.path.join("runs", name)
     maybe_generate(config)
-    last = loop.train(config, workdir)
+    try:
+        last = loop.train(config, workdir)
+    except KeyboardInterrupt:   # Ctrl-C or a driver's deadline; the loop closed its writers
+        logging.warning("interrupted; the same command resumes from the newest checkpoint "
+                        "under %s", os.path.join(workdir, checkpoint.CKPT_DIR))
+        raise SystemExit(130) from None
     logging.info("done: %s", {k: round(v, 5) for k, v in last.items()})
 
 

@@ -372,11 +372,14 @@ class Done:
 
 
 def _stop(p: subprocess.Popen, grace: float = GRACE_S) -> None:
-    """SIGINT to the child's process group (train.py closes its checkpointer), SIGKILL after
-    `grace` s (a process inside a compile only sees SIGINT when the compile returns)."""
-    for sig, wait in ((signal.SIGINT, grace), (signal.SIGKILL, 30.0)):
+    """SIGINT to the child (train.py closes its checkpointer and its Grain workers), SIGKILL
+    to its whole process group after `grace` s (a process inside a compile only sees SIGINT
+    when the compile returns). The SIGINT goes to the child alone: sent to the group, it
+    also hit each Grain worker, which died printing a KeyboardInterrupt traceback into the
+    run's log while train.py was shutting it down anyway."""
+    for kill, sig, wait in ((os.kill, signal.SIGINT, grace), (os.killpg, signal.SIGKILL, 30.0)):
         try:
-            os.killpg(p.pid, sig)
+            kill(p.pid, sig)
         except ProcessLookupError:
             return
         try:

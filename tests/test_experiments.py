@@ -269,6 +269,28 @@ def test_deadline_stop_is_a_sigint_even_when_the_driver_ignores_it(tmp_path):
     assert done.wall_s < 30.0                                   # did not wait out the grace
 
 
+def test_deadline_stop_leaves_the_childs_own_children_to_it(tmp_path):
+    """The SIGINT at the deadline reaches the child alone, which shuts its workers down
+    itself (train.py: `data_iter.close()`), as Grain's would be; SIGKILL takes the group.
+    The child waits 1 s before stopping its worker, so a SIGINT to the group would show."""
+    # (the prints join their words at run time: the log also holds the command's text)
+    worker = ("import signal, sys, time\n"
+              "signal.signal(signal.SIGINT, lambda *a: (print('worker', 'got', 'SIGINT', "
+              "flush=True), sys.exit(5)))\nprint('worker', 'up', flush=True); time.sleep(60)")
+    child = ("import subprocess, sys, time\n"
+             f"w = subprocess.Popen([sys.executable, '-c', {worker!r}])\n"
+             "try:\n    print('started', flush=True); time.sleep(60)\n"
+             "except KeyboardInterrupt:\n    time.sleep(1.0); w.terminate(); w.wait()\n"
+             "    print('worker', 'stopped', w.returncode, flush=True); raise SystemExit(3)")
+    log = str(tmp_path / "child.log")
+    done = sim_claims.run_process([sys.executable, "-c", child], log, time.time() + 5.0,
+                                  dict(os.environ), grace=30.0)
+    text = open(log).read()
+    assert done.timed_out and done.rc == 3 and "worker up" in text, (done, text)
+    assert "worker got SIGINT" not in text
+    assert f"worker stopped {-signal.SIGTERM}" in text, text
+
+
 def _recomputed_suite_rates(report_json: dict) -> dict[str, float]:
     """Mean over each suite's tasks of successes / episodes, from the per-episode record."""
     by_suite: dict[str, list[float]] = {}
