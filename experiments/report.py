@@ -33,7 +33,8 @@ Definitions:
   smoothed seed-mean curve: the seed mean at the last step all its seeds logged); a
   variant's time = the first wall time where its seed-mean curve reaches the target, linearly
   interpolated between logged points; ratio = that time / the baseline's total training
-  wall time (the same curve's last point).
+  wall time (the same curve's last point). "per seed": the range of the same ratio from each
+  seed's own curve, against the same target and baseline time.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ import math
 import os
 import shlex
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -255,9 +256,11 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
                                             for e in r.evals.values())]
     suites += sorted({s for r in runs.values() for e in r.evals.values() for s in e["suites"]}
                      - set(suites))
-    accuracy, success, training = {}, {}, {}
+    accuracy, success, training, seed_curves = {}, {}, {}, {}
     for v, rs in by_variant.items():
-        curves = [smooth_curve(r.curve, smooth_logs) for r in rs if len(r.curve["step"])]
+        seed_curves[v] = {r.seed: smooth_curve(r.curve, smooth_logs)
+                          for r in rs if len(r.curve["step"])}
+        curves = list(seed_curves[v].values())
         if curves:
             m = mean_curve(curves)
             accuracy[v] = {k: (x.tolist() if isinstance(x, np.ndarray) else x)
@@ -283,9 +286,14 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
         for v, a in accuracy.items():
             t = time_to_reach(np.asarray(a["wall_s"]), np.asarray(a["accuracy"]), target)
             r = None if t is None or total <= 0 else t / total
+            # Each seed's own curve against the same target and baseline time: the spread.
+            per_seed = {}
+            for seed, c in seed_curves[v].items():
+                ts = time_to_reach(c["wall_s"], c["accuracy"], target)
+                per_seed[seed] = None if ts is None or total <= 0 else ts / total
             ratio["variants"][v] = {"time_s": t, "ratio": r,
                                     "meets_goal": None if r is None else bool(r <= goal_ratio),
-                                    "wall_s": a["wall_s"][-1]}
+                                    "wall_s": a["wall_s"][-1], "ratio_per_seed": per_seed}
     devices = sorted({e["timing"]["device_kind"] for r in runs.values()
                       for e in r.evals.values() if "timing" in e})
     evals = [e.get("eval") for r in runs.values() for e in r.evals.values() if e.get("eval")]
@@ -372,6 +380,16 @@ def _fmt(x: float | None, spec: str) -> str:
     return "-" if x is None else format(x, spec)
 
 
+def _per_seed(ratios: Mapping[int, float | None]) -> str:
+    """'min-max' of the seeds' ratios ('-' with one seed; 'not reached' counted apart)."""
+    got = [r for r in ratios.values() if r is not None]
+    if len(ratios) < 2:
+        return "-"
+    cell = f"{min(got):.3f}-{max(got):.3f}" if got else ""
+    missing = len(ratios) - len(got)
+    return cell + (f"{', ' if cell else ''}{missing} not reached" if missing else "")
+
+
 def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> str:
     """The docs/results.md fragment."""
     spec = (experiment or {}).get("spec", {})
@@ -414,8 +432,9 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
                   f"({r['target_accuracy']:.3f}, reached by `{r['baseline']}` after "
                   f"{r['baseline_wall_s']:.1f} s; accuracy curves: trailing mean of "
                   f"{r['smooth_logs']} logs); goal: ratio <= {r['goal_ratio']:.2f}:", "",
-                  "| Method | samples/s | training wall (s) | time to target (s) | ratio | goal |",
-                  "|---|---|---|---|---|---|"]
+                  "| Method | samples/s | training wall (s) | time to target (s) | ratio | "
+                  "per seed | goal |",
+                  "|---|---|---|---|---|---|---|"]
         for v, x in r["variants"].items():
             goal = "-" if x["meets_goal"] is None else ("met" if x["meets_goal"] else "missed")
             if x["time_s"] is None:
@@ -424,7 +443,8 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
                 goal = "(baseline)"
             lines.append(f"| {v} | {_fmt(summary['training'][v]['samples_per_s'], '.1f')} | "
                          f"{x['wall_s']:.1f} | {_fmt(x['time_s'], '.1f')} | "
-                         f"{_fmt(x['ratio'], '.3f')} | {goal} |")
+                         f"{_fmt(x['ratio'], '.3f')} | {_per_seed(x['ratio_per_seed'])} | "
+                         f"{goal} |")
     else:
         lines.append(f"No `{r['baseline']}` run: no wall-time ratio.")
     lines += ["", f"![action-token accuracy vs wall time]({image_prefix}accuracy_vs_wall.png)",

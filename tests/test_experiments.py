@@ -123,6 +123,12 @@ def test_report_numbers_on_handmade_runs(handmade):
     assert r["variants"]["oat"]["meets_goal"] is True          # 0.29 <= 1 / 2.5
     assert r["variants"]["patches"]["ratio"] == pytest.approx(1.0)
     assert r["variants"]["patches"]["meets_goal"] is False
+    # Per seed, each seed's own curve: s0 (wall 5, 10, ...) crosses 0.8 between (5 s, 0.6)
+    # and (10 s, 0.9) at 5 + 0.2 / 0.3 * 5; s1 (10, 20, ...) between (10, 0.4) and (20, 0.9).
+    per = r["variants"]["oat"]["ratio_per_seed"]
+    assert per[0] == pytest.approx((5 + 0.2 / 0.3 * 5) / 45.0)
+    assert per[1] == pytest.approx((10 + 0.4 / 0.5 * 10) / 45.0)
+    assert r["variants"]["patches"]["ratio_per_seed"] == {0: pytest.approx(1.0)}
 
     # Success: patches (1 seed) at step 40 with its binomial SE; oat at step 20, the last
     # step both seeds have, mean and SE over the two seeds.
@@ -146,7 +152,11 @@ def test_report_numbers_on_handmade_runs(handmade):
     assert "| Method | visual tokens | seeds | step | Spatial | Object | Average |" in md
     assert "| patches | 60 | 1 | 40 | 50.0 ± 5.0 | 40.0 ± 6.0 | 45.0 ± 3.9 |" in md
     assert "| oat | 16 | 2 | 20 | 50.0 ± 10.0 | 60.0 ± 10.0 | 55.0 ± 0.0 |" in md
-    assert f"| {13.125:.1f} | {13.125 / 45:.3f} | met |" in md
+    assert (f"| {13.125:.1f} | {13.125 / 45:.3f} | {(5 + 0.2 / 0.3 * 5) / 45:.3f}-"
+            f"{18 / 45:.3f} | met |") in md
+    assert "| 45.0 | 1.000 | - | (baseline) |" in md
+    assert report._per_seed({0: 0.25, 1: None, 2: 0.5}) == "0.250-0.500, 1 not reached"
+    assert report._per_seed({0: None, 1: None}) == "2 not reached"
     for png in ("accuracy_vs_wall.png", "accuracy_vs_steps.png", "success_vs_steps.png"):
         assert (root / "report" / png).read_bytes()[:4] == b"\x89PNG"
     assert json.loads((root / "report" / "summary.json").read_text())["variants"] == [
