@@ -18,9 +18,12 @@ Full fine-tuning from random init, bf16 compute / fp32 weights, AdamW 3e-4, 500 
 steps, cosine to 10 %, batch 64, OpenVLA's crop augmentation; the four-suite dataset at
 128 px (generated on first use, 50 demos per task; the claims runs use 20).
 
-Expect: not yet measured. From the FLOP count, at the ~35 % MFU of the 7B step on one H100,
-~2,000 (patches) and up to ~9,000 (oat) samples/s; the loader (`data.num_workers=-1`) must
-keep up with the latter (`bench/loader_throughput.py`, and the run's `input_wait_frac`).
+Expect (one H100, the first command, 6000 steps; docs/results.md, session 35): patches
+1,041 and oat 2,225 training samples/s (17.9 and 9.9 % MFU: a model this small does not fill
+the card at batch 64); action-token accuracy at step 6000 0.619 and 0.622, oat passing the
+baseline's final accuracy after 0.40 of its training wall time; success at step 6000 over
+the four suites' 40 tasks x 5 episodes 2.5 % (patches, 1 seed) and 7.3 ± 0.9 % (oat, 3
+seeds), long 0 % for both.
 The helpers for `data.masks='dataset'` must mask the same 16x16 grid
 (`configs/objects_sim.py:grid16`).
 """
