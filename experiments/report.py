@@ -283,14 +283,16 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
         # of each seed's last interval when the seeds logged the same steps).
         target, total = b["accuracy"][-1], b["wall_s"][-1]
         ratio.update(target_accuracy=target, baseline_wall_s=total, variants={})
+
+        def time_and_ratio(wall, acc) -> tuple[float | None, float | None]:
+            t = time_to_reach(np.asarray(wall), np.asarray(acc), target)
+            return t, None if t is None or total <= 0 else t / total
+
         for v, a in accuracy.items():
-            t = time_to_reach(np.asarray(a["wall_s"]), np.asarray(a["accuracy"]), target)
-            r = None if t is None or total <= 0 else t / total
-            # Each seed's own curve against the same target and baseline time: the spread.
-            per_seed = {}
-            for seed, c in seed_curves[v].items():
-                ts = time_to_reach(c["wall_s"], c["accuracy"], target)
-                per_seed[seed] = None if ts is None or total <= 0 else ts / total
+            t, r = time_and_ratio(a["wall_s"], a["accuracy"])
+            # each seed's own curve against the same target and baseline time: the spread
+            per_seed = {seed: time_and_ratio(c["wall_s"], c["accuracy"])[1]
+                        for seed, c in seed_curves[v].items()}
             ratio["variants"][v] = {"time_s": t, "ratio": r,
                                     "meets_goal": None if r is None else bool(r <= goal_ratio),
                                     "wall_s": a["wall_s"][-1], "ratio_per_seed": per_seed}
