@@ -1,7 +1,8 @@
 """Report of a `sim_claims.py` experiment: curves, the paper-format table, the wall-time ratio.
 
     python experiments/report.py --results=runs/claims [--out=runs/claims/report] \
-        [--baseline=patches] [--smooth_logs=10] [--image_prefix=results/]
+        [--baseline=patches] [--smooth_logs=10] [--image_prefix=results/] \
+        [--pool_from_step=5000 --pool_against=oat]
 
 Reads `<results>/results.jsonl` (one row per run and checkpoint step) and each run's
 `<results>/runs/<run>/metrics.jsonl` and `config.json`, and writes under --out:
@@ -35,6 +36,11 @@ Definitions:
   interpolated between logged points; ratio = that time / the baseline's total training
   wall time (the same curve's last point). "per seed": the range of the same ratio from each
   seed's own curve, against the same target and baseline time.
+- Pooled table (--pool_from_step=N): each variant's successes / episodes summed over its
+  checkpoints from step N on that all its seeds evaluated, per suite and overall; the seed
+  mean ± SE of the seeds' pooled rates; and the two-proportion z of the overall rate against
+  --pool_against's: (p - p_ref) / sqrt(p(1-p)/n + p_ref(1-p_ref)/n_ref). docs/results.md's
+  "episodes from step 5000 on" and "SE below oat" are these numbers.
 """
 
 from __future__ import annotations
@@ -247,8 +253,56 @@ def success_summary(runs: Sequence[RunData], suites: Sequence[str]) -> dict:
     return {"step": final, "seeds": len(runs), "table": table, "curves": curves}
 
 
+def two_proportion_z(k: int, n: int, k_ref: int, n_ref: int) -> float | None:
+    """(p - p_ref) / sqrt(p(1-p)/n + p_ref(1-p_ref)/n_ref), p = k / n: how many binomial SEs
+    a pooled rate lies above (> 0) or below a reference's; None when the SE is 0."""
+    if n <= 0 or n_ref <= 0:
+        return None
+    p, q = k / n, k_ref / n_ref
+    var = p * (1 - p) / n + q * (1 - q) / n_ref
+    return None if var <= 0 else (p - q) / math.sqrt(var)
+
+
+def pooled_summary(by_variant: Mapping[str, Sequence[RunData]], suites: Sequence[str],
+                   from_step: int, reference: str) -> dict:
+    """Episodes pooled over each variant's checkpoints from `from_step` on (the steps every
+    one of its seeds has evaluated): per suite and overall successes / episodes, the overall
+    seed mean ± SE of the seeds' pooled rates, and the overall rate's z against `reference`'s
+    (`two_proportion_z`). Late checkpoints of one run are not independent samples of one
+    policy; the pooled count is a summary of where the runs ended up, as in docs/results.md."""
+    out: dict[str, Any] = {"from_step": int(from_step), "reference": reference, "variants": {}}
+    for v, rs in by_variant.items():
+        common = set.intersection(*(set(r.evals) for r in rs)) if rs else set()
+        steps = sorted(s for s in common if s >= from_step)
+        if not steps:
+            out.setdefault("missing", []).append(v)
+            continue
+        rows = {r.seed: [r.evals[s] for s in steps] for r in rs}
+        cells = {}
+        for suite in list(suites) + [AVERAGE]:
+            got = [row["overall"] if suite == AVERAGE else row["suites"].get(suite)
+                   for rr in rows.values() for row in rr]
+            if all(g is not None for g in got):
+                cells[suite] = {"successes": int(sum(g["successes"] for g in got)),
+                                "episodes": int(sum(g["episodes"] for g in got))}
+        rates = [sum(row["overall"]["successes"] for row in rr)
+                 / max(1, sum(row["overall"]["episodes"] for row in rr)) for rr in rows.values()]
+        mean, se = (rates[0], None) if len(rates) == 1 else \
+            (float(np.mean(rates)), float(np.std(rates, ddof=1) / math.sqrt(len(rates))))
+        out["variants"][v] = {"steps": steps, "seeds": sorted(rows), "cells": cells,
+                              "seed_mean": mean, "seed_se": se}
+    ref = out["variants"].get(reference, {}).get("cells", {}).get(AVERAGE)
+    for v, x in out["variants"].items():
+        mine = x["cells"].get(AVERAGE)
+        x["z_vs_reference"] = None if v == reference or ref is None or mine is None else \
+            two_proportion_z(mine["successes"], mine["episodes"], ref["successes"],
+                             ref["episodes"])
+    return out
+
+
 def summarize(runs: dict[str, RunData], baseline: str = "patches",
-              goal_ratio: float = GOAL_RATIO, smooth_logs: int = SMOOTH_LOGS) -> dict:
+              goal_ratio: float = GOAL_RATIO, smooth_logs: int = SMOOTH_LOGS,
+              pool_from_step: int | None = None, pool_against: str = "oat") -> dict:
     variants = order_variants([r.variant for r in runs.values()])
     by_variant = {v: sorted((r for r in runs.values() if r.variant == v), key=lambda r: r.seed)
                   for v in variants}
@@ -299,8 +353,10 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
     devices = sorted({e["timing"]["device_kind"] for r in runs.values()
                       for e in r.evals.values() if "timing" in e})
     evals = [e.get("eval") for r in runs.values() for e in r.evals.values() if e.get("eval")]
+    pooled = None if pool_from_step is None else \
+        pooled_summary(by_variant, suites, pool_from_step, pool_against)
     return {"variants": variants, "suites": suites, "accuracy": accuracy, "success": success,
-            "training": training, "time_to_baseline": ratio, "devices": devices,
+            "pooled": pooled, "training": training, "time_to_baseline": ratio, "devices": devices,
             "eval": evals[0] if evals else None,
             "runs": {n: {"variant": r.variant, "seed": r.seed,
                          "steps_logged": int(r.curve["step"][-1]) if len(r.curve["step"]) else 0,
@@ -342,7 +398,8 @@ def plot_accuracy(summary: dict, x: str, path: str) -> None:
     ax.set_ylabel("action-token accuracy (train)" if k == 1
                   else f"action-token accuracy (train, mean of {k} logs)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:   # runs evaluated but never logged: no lines
+        ax.legend(fontsize=8)
     fig.tight_layout()
     _save(fig, path)
 
@@ -390,6 +447,34 @@ def _per_seed(ratios: Mapping[int, float | None]) -> str:
     cell = f"{min(got):.3f}-{max(got):.3f}" if got else ""
     missing = len(ratios) - len(got)
     return cell + (f"{', ' if cell else ''}{missing} not reached" if missing else "")
+
+
+def _pooled_markdown(summary: dict) -> list[str]:
+    pooled = summary.get("pooled")
+    if not pooled or not pooled["variants"]:
+        return []
+    suites, ref = summary["suites"], pooled["reference"]
+    lines = ["", f"Episodes pooled over the checkpoints from step {pooled['from_step']} on "
+             "(those every seed of the variant has): successes / episodes (%), the seed mean "
+             f"± SE of the seeds' pooled rates, and binomial SEs against `{ref}`:", ""]
+    head = ["Method", "seeds", "steps"] + [x.capitalize() for x in suites] + \
+        ["Average", "seed mean", f"vs {ref}"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for v, x in pooled["variants"].items():
+        cells = [v, str(len(x["seeds"])), f"{x['steps'][0]}-{x['steps'][-1]}"]
+        for col in list(suites) + [AVERAGE]:
+            c = x["cells"].get(col)
+            cells.append("-" if c is None else f"{c['successes']} / {c['episodes']} "
+                         f"({100 * c['successes'] / max(1, c['episodes']):.1f})")
+        cells.append(f"{100 * x['seed_mean']:.1f}" + ("" if x["seed_se"] is None
+                                                     else f" ± {100 * x['seed_se']:.1f}"))
+        z = x["z_vs_reference"]
+        cells.append("(reference)" if v == ref else _fmt(z, "+.1f"))
+        lines.append("| " + " | ".join(cells) + " |")
+    if pooled.get("missing"):
+        lines += ["", f"(Not in the table: {', '.join(pooled['missing'])}, with no checkpoint "
+                  f"from step {pooled['from_step']} on that all its seeds have evaluated.)"]
+    return lines
 
 
 def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> str:
@@ -449,6 +534,7 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
                          f"{goal} |")
     else:
         lines.append(f"No `{r['baseline']}` run: no wall-time ratio.")
+    lines += _pooled_markdown(summary)
     lines += ["", f"![action-token accuracy vs wall time]({image_prefix}accuracy_vs_wall.png)",
               f"![action-token accuracy vs steps]({image_prefix}accuracy_vs_steps.png)",
               f"![success vs steps]({image_prefix}success_vs_steps.png)", ""]
@@ -460,12 +546,13 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
 
 def write_report(results_dir: str, out_dir: str, *, baseline: str = "patches",
                  goal_ratio: float = GOAL_RATIO, smooth_logs: int = SMOOTH_LOGS,
-                 image_prefix: str = "") -> dict:
+                 image_prefix: str = "", pool_from_step: int | None = None,
+                 pool_against: str = "oat") -> dict:
     """Writes the plots, summary.json and results.md under `out_dir`; returns the summary."""
     runs = load_runs(results_dir)
     if not runs:
         raise FileNotFoundError(f"no runs under {results_dir} (results.jsonl / runs/*/{JSONL})")
-    summary = summarize(runs, baseline, goal_ratio, smooth_logs)
+    summary = summarize(runs, baseline, goal_ratio, smooth_logs, pool_from_step, pool_against)
     experiment = None
     epath = os.path.join(results_dir, "experiment.json")
     if os.path.exists(epath):
@@ -491,12 +578,18 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--smooth_logs", type=int, default=SMOOTH_LOGS,
                    help="trailing-mean window of the accuracy curves in logs (1: raw)")
     p.add_argument("--image_prefix", default="", help="prefix of the image links in results.md")
+    p.add_argument("--pool_from_step", type=int, default=None,
+                   help="add a table of the episodes pooled over the checkpoints from this "
+                        "step on (e.g. 5000: where the CPU runs begin to succeed)")
+    p.add_argument("--pool_against", default="oat",
+                   help="the pooled table's reference variant for the binomial SEs")
     a = p.parse_args(argv)
     out = a.out or os.path.join(a.results, "report")
     if a.smooth_logs < 1:
         p.error(f"--smooth_logs must be >= 1, got {a.smooth_logs}")
     summary = write_report(a.results, out, baseline=a.baseline, goal_ratio=a.goal_ratio,
-                           smooth_logs=a.smooth_logs, image_prefix=a.image_prefix)
+                           smooth_logs=a.smooth_logs, image_prefix=a.image_prefix,
+                           pool_from_step=a.pool_from_step, pool_against=a.pool_against)
     with open(os.path.join(out, "results.md")) as f:
         print(f.read())
     return summary

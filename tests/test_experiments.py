@@ -163,6 +163,48 @@ def test_report_numbers_on_handmade_runs(handmade):
         "patches", "oat"]
 
 
+def test_report_pools_episodes_from_a_step_on(tmp_path):
+    def row(run, variant, seed, step, spatial, goal):   # (successes, episodes) per suite
+        def entry(k, n):
+            return {"success_rate": k / n, "se": 0.0, "successes": k, "episodes": n}
+        return {"run": run, "variant": variant, "seed": seed, "step": step,
+                "suites": {"spatial": entry(*spatial), "goal": entry(*goal)},
+                "overall": entry(spatial[0] + goal[0], spatial[1] + goal[1])}
+    rows = [row("patches-s0", "patches", 0, 10, (9, 10), (9, 10)),    # before from_step
+            row("patches-s0", "patches", 0, 20, (1, 10), (0, 10)),
+            row("patches-s0", "patches", 0, 30, (2, 10), (1, 10)),
+            row("oat-s0", "oat", 0, 20, (3, 10), (2, 10)),
+            row("oat-s0", "oat", 0, 30, (4, 10), (3, 10)),
+            row("oat-s1", "oat", 1, 20, (5, 10), (1, 10)),
+            row("oat-s1", "oat", 1, 30, (6, 10), (2, 10)),
+            row("single-s0", "single", 0, 10, (0, 10), (0, 10))]        # nothing from 20 on
+    _write_jsonl(str(tmp_path / "results.jsonl"), rows)
+    s = report.write_report(str(tmp_path), str(tmp_path / "report"), pool_from_step=20)
+    pooled = s["pooled"]
+    pt, ot = pooled["variants"]["patches"], pooled["variants"]["oat"]
+    assert pt["steps"] == [20, 30] and ot["steps"] == [20, 30] and ot["seeds"] == [0, 1]
+    assert pt["cells"]["spatial"] == {"successes": 3, "episodes": 20}
+    assert pt["cells"]["average"] == {"successes": 4, "episodes": 40}
+    assert ot["cells"]["goal"] == {"successes": 8, "episodes": 40}
+    assert ot["cells"]["average"] == {"successes": 26, "episodes": 80}
+    seed_rates = [(3 + 2 + 4 + 3) / 40, (5 + 1 + 6 + 2) / 40]
+    assert ot["seed_mean"] == pytest.approx(np.mean(seed_rates))
+    assert ot["seed_se"] == pytest.approx(np.std(seed_rates, ddof=1) / math.sqrt(2))
+    assert pt["seed_se"] is None
+    p, q = 4 / 40, 26 / 80
+    z = (p - q) / math.sqrt(p * (1 - p) / 40 + q * (1 - q) / 80)
+    assert pt["z_vs_reference"] == pytest.approx(z) and z < -2.5
+    assert ot["z_vs_reference"] is None and pooled["missing"] == ["single"]
+    md = (tmp_path / "report" / "results.md").read_text()
+    assert (f"| patches | 1 | 20-30 | 3 / 20 (15.0) | 1 / 20 (5.0) | 4 / 40 (10.0) | 10.0 | "
+            f"{z:+.1f} |") in md
+    assert "| oat | 2 | 20-30 | 18 / 40 (45.0) | 8 / 40 (20.0) | 26 / 80 (32.5) |" in md
+    assert "Not in the table: single" in md
+    assert report.two_proportion_z(0, 10, 0, 10) is None      # no variance: no z
+    assert report.write_report(str(tmp_path), str(tmp_path / "r2"))["pooled"] is None
+    assert "pooled" not in (tmp_path / "r2" / "results.md").read_text()
+
+
 def test_report_adds_subgoal_rates_on_the_long_suite(tmp_path):
     runs = tmp_path / "runs"
     for name in ("patches-s0", "oat-s0", "oat-s1"):
