@@ -228,12 +228,14 @@ def _subgoal_mean(rows: Sequence[dict], suite: str) -> float | None:
     return None if any(g is None for g in got) else float(np.mean(got))
 
 
+def common_steps(runs: Sequence[RunData]) -> list[int]:
+    """The checkpoint steps every one of `runs` has evaluated, ascending."""
+    return sorted(set.intersection(*(set(r.evals) for r in runs))) if runs else []
+
+
 def success_summary(runs: Sequence[RunData], suites: Sequence[str]) -> dict:
     """One variant's table row (its last step evaluated for every seed) and curves."""
-    common = None
-    for r in runs:
-        common = set(r.evals) if common is None else common & set(r.evals)
-    steps = sorted(common or ())
+    steps = common_steps(runs)
     curves = {}
     for s in list(suites) + [AVERAGE]:
         pts = [(step, _suite_stats([r.evals[step] for r in runs], s)) for step in steps]
@@ -272,8 +274,7 @@ def pooled_summary(by_variant: Mapping[str, Sequence[RunData]], suites: Sequence
     policy; the pooled count is a summary of where the runs ended up, as in docs/results.md."""
     out: dict[str, Any] = {"from_step": int(from_step), "reference": reference, "variants": {}}
     for v, rs in by_variant.items():
-        common = set.intersection(*(set(r.evals) for r in rs)) if rs else set()
-        steps = sorted(s for s in common if s >= from_step)
+        steps = [s for s in common_steps(rs) if s >= from_step]
         if not steps:
             out.setdefault("missing", []).append(v)
             continue
