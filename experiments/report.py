@@ -206,16 +206,23 @@ def time_to_reach(wall: np.ndarray, acc: np.ndarray, target: float) -> float | N
     return float(w0 + (target - a0) / (a1 - a0) * (w1 - w0))
 
 
-def mean_se(rates: Sequence[float], ses: Sequence[float]) -> tuple[float, float]:
-    """(mean, SE): one seed -> its binomial SE; several -> sample std / sqrt(seeds)."""
+def mean_se(rates: Sequence[float], ses: Sequence[float | None]
+            ) -> tuple[float, float | None]:
+    """(mean, SE): one seed -> its binomial SE (None if not given); several -> sample std /
+    sqrt(seeds)."""
     rates = np.asarray(rates, np.float64)
     if len(rates) == 1:
-        return float(rates[0]), float(ses[0])
+        return float(rates[0]), None if ses[0] is None else float(ses[0])
     return float(rates.mean()), float(rates.std(ddof=1) / math.sqrt(len(rates)))
 
 
+def _suite_entry(row: dict, suite: str) -> dict | None:
+    """A results.jsonl row's entry for `suite` (AVERAGE: its overall entry); None if absent."""
+    return row["overall"] if suite == AVERAGE else row["suites"].get(suite)
+
+
 def _suite_stats(rows: Sequence[dict], suite: str) -> tuple[float, float] | None:
-    got = [r["overall"] if suite == AVERAGE else r["suites"].get(suite) for r in rows]
+    got = [_suite_entry(r, suite) for r in rows]
     if any(g is None for g in got):
         return None
     return mean_se([g["success_rate"] for g in got], [g["se"] for g in got])
@@ -281,15 +288,13 @@ def pooled_summary(by_variant: Mapping[str, Sequence[RunData]], suites: Sequence
         rows = {r.seed: [r.evals[s] for s in steps] for r in rs}
         cells = {}
         for suite in list(suites) + [AVERAGE]:
-            got = [row["overall"] if suite == AVERAGE else row["suites"].get(suite)
-                   for rr in rows.values() for row in rr]
+            got = [_suite_entry(row, suite) for rr in rows.values() for row in rr]
             if all(g is not None for g in got):
                 cells[suite] = {"successes": int(sum(g["successes"] for g in got)),
                                 "episodes": int(sum(g["episodes"] for g in got))}
         rates = [sum(row["overall"]["successes"] for row in rr)
                  / max(1, sum(row["overall"]["episodes"] for row in rr)) for rr in rows.values()]
-        mean, se = (rates[0], None) if len(rates) == 1 else \
-            (float(np.mean(rates)), float(np.std(rates, ddof=1) / math.sqrt(len(rates))))
+        mean, se = mean_se(rates, [None] * len(rates))
         out["variants"][v] = {"steps": steps, "seeds": sorted(rows), "cells": cells,
                               "seed_mean": mean, "seed_se": se}
     ref = out["variants"].get(reference, {}).get("cells", {}).get(AVERAGE)
