@@ -1,11 +1,14 @@
 """Report of a `sim_claims.py` experiment: curves, the paper-format table, the wall-time ratio.
 
-    python experiments/report.py --results=runs/claims [--out=runs/claims/report] \
-        [--baseline=patches] [--smooth_logs=10] [--image_prefix=results/] \
-        [--pool_from_step=5000 --pool_against=oat]
+    python experiments/report.py --results=runs/claims[,OTHER_OUT...] \
+        [--out=runs/claims/report] [--baseline=patches] [--smooth_logs=10] \
+        [--image_prefix=results/] [--pool_from_step=5000 --pool_against=oat]
 
 Reads `<results>/results.jsonl` (one row per run and checkpoint step) and each run's
-`<results>/runs/<run>/metrics.jsonl` and `config.json`, and writes under --out:
+`<results>/runs/<run>/metrics.jsonl` and `config.json`, and writes under --out. Several
+comma-separated --results (seeds or variants run in other sessions, e.g. the records under
+docs/results/records/) make one report: their run names must differ and their experiments
+agree on all but `eval_every` (`load_records`).
 
   accuracy_vs_wall.png   training action-token accuracy against training wall time, one
                          line per variant, mean ± std over seeds (a band when > 1 seed)
@@ -163,6 +166,44 @@ def load_runs(results_dir: str) -> dict[str, RunData]:
                             _visual_tokens(metrics, config),
                             {int(r["step"]): r for r in mine})   # a repeated step: the last
     return out
+
+
+def merge_experiments(records: Sequence[tuple[str, dict | None]]) -> dict | None:
+    """One experiment record of several --out dirs' experiment.json (None: absent): the first
+    spec, every call. Specs must agree on all but `eval_every` (tables use the checkpoints
+    every seed has), so that no table mixes unlike runs."""
+    present = [(d, e) for d, e in records if e is not None]
+    if not present:
+        return None
+    (first_dir, first), calls = present[0], []
+    for d, e in present:
+        differs = sorted(k for k in set(first["spec"]) | set(e["spec"])
+                         if k != "eval_every" and first["spec"].get(k) != e["spec"].get(k))
+        if differs:
+            raise ValueError(f"{d} holds another experiment than {first_dir}: its "
+                             f"{', '.join(differs)} differ; report them separately")
+        calls += e.get("calls", [])
+    return {"spec": first["spec"], "calls": calls}
+
+
+def load_records(results_dirs: Sequence[str]) -> tuple[dict[str, RunData], dict | None]:
+    """The runs (by name) and the merged experiment record of one or several --out dirs."""
+    runs, experiments = {}, []
+    for d in results_dirs:
+        if not os.path.isdir(d):
+            raise FileNotFoundError(f"--results {d}: no such directory")
+        for name, run in load_runs(d).items():
+            if name in runs:
+                raise ValueError(f"run {name} is in more than one of {list(results_dirs)}; "
+                                 "a rerun of a seed needs its own report")
+            runs[name] = run
+        epath = os.path.join(d, "experiment.json")
+        if os.path.exists(epath):
+            with open(epath) as f:
+                experiments.append((d, json.load(f)))
+        else:
+            experiments.append((d, None))
+    return runs, merge_experiments(experiments)
 
 
 def order_variants(variants: Sequence[str]) -> list[str]:
@@ -550,20 +591,18 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
     return "\n".join(lines)
 
 
-def write_report(results_dir: str, out_dir: str, *, baseline: str = "patches",
-                 goal_ratio: float = GOAL_RATIO, smooth_logs: int = SMOOTH_LOGS,
-                 image_prefix: str = "", pool_from_step: int | None = None,
-                 pool_against: str = "oat") -> dict:
-    """Writes the plots, summary.json and results.md under `out_dir`; returns the summary."""
-    runs = load_runs(results_dir)
+def write_report(results_dir: str | Sequence[str], out_dir: str, *,
+                 baseline: str = "patches", goal_ratio: float = GOAL_RATIO,
+                 smooth_logs: int = SMOOTH_LOGS, image_prefix: str = "",
+                 pool_from_step: int | None = None, pool_against: str = "oat") -> dict:
+    """Writes the plots, summary.json and results.md under `out_dir` of one --out dir's
+    experiment or several (`load_records`); returns the summary."""
+    dirs = [results_dir] if isinstance(results_dir, str) else list(results_dir)
+    runs, experiment = load_records(dirs)
     if not runs:
-        raise FileNotFoundError(f"no runs under {results_dir} (results.jsonl / runs/*/{JSONL})")
+        raise FileNotFoundError(f"no runs under {', '.join(dirs)} "
+                                f"(results.jsonl / runs/*/{JSONL})")
     summary = summarize(runs, baseline, goal_ratio, smooth_logs, pool_from_step, pool_against)
-    experiment = None
-    epath = os.path.join(results_dir, "experiment.json")
-    if os.path.exists(epath):
-        with open(epath) as f:
-            experiment = json.load(f)
     os.makedirs(out_dir, exist_ok=True)
     plot_accuracy(summary, "wall_s", os.path.join(out_dir, "accuracy_vs_wall.png"))
     plot_accuracy(summary, "step", os.path.join(out_dir, "accuracy_vs_steps.png"))
@@ -577,8 +616,9 @@ def write_report(results_dir: str, out_dir: str, *, baseline: str = "patches",
 def main(argv: Sequence[str] | None = None) -> dict:
     p = argparse.ArgumentParser(prog="python experiments/report.py",
                                 description=__doc__.split("\n")[0])
-    p.add_argument("--results", required=True, help="the --out of sim_claims.py")
-    p.add_argument("--out", default="", help="default <results>/report")
+    p.add_argument("--results", required=True,
+                   help="the --out of sim_claims.py, or several, comma-separated")
+    p.add_argument("--out", default="", help="default <first results>/report")
     p.add_argument("--baseline", default="patches")
     p.add_argument("--goal_ratio", type=float, default=GOAL_RATIO)
     p.add_argument("--smooth_logs", type=int, default=SMOOTH_LOGS,
@@ -590,10 +630,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--pool_against", default="oat",
                    help="the pooled table's reference variant for the binomial SEs")
     a = p.parse_args(argv)
-    out = a.out or os.path.join(a.results, "report")
+    dirs = [d for d in a.results.split(",") if d]
+    out = a.out or os.path.join(dirs[0], "report")
     if a.smooth_logs < 1:
         p.error(f"--smooth_logs must be >= 1, got {a.smooth_logs}")
-    summary = write_report(a.results, out, baseline=a.baseline, goal_ratio=a.goal_ratio,
+    summary = write_report(dirs, out, baseline=a.baseline, goal_ratio=a.goal_ratio,
                            smooth_logs=a.smooth_logs, image_prefix=a.image_prefix,
                            pool_from_step=a.pool_from_step, pool_against=a.pool_against)
     with open(os.path.join(out, "results.md")) as f:

@@ -231,6 +231,39 @@ def test_report_adds_subgoal_rates_on_the_long_suite(tmp_path):
     assert "| 0.0 ± 0.0 | " in (tmp_path / "report" / "results.md").read_text()
 
 
+def test_report_merges_records_of_several_out_dirs(handmade, tmp_path_factory):
+    root, rows = handmade
+    whole = report.write_report(str(root), str(root / "report"), smooth_logs=1)
+    # The same runs split over two --out dirs, as seeds run in two sessions are: oat-s1
+    # (its metrics and its results rows) moves to a second record.
+    other = tmp_path_factory.mktemp("other")
+    os.makedirs(other / "runs")
+    os.rename(root / "runs" / "oat-s1", other / "runs" / "oat-s1")
+    _write_jsonl(str(root / "results.jsonl"), [r for r in rows if r["run"] != "oat-s1"])
+    _write_jsonl(str(other / "results.jsonl"), [r for r in rows if r["run"] == "oat-s1"])
+    spec = {"config": "configs/x.py", "steps": 40, "eval_every": 20, "set": {}, "eval": {}}
+    for d, every, argv in ((root, 20, ["python", "a"]), (other, 40, ["python", "b"])):   # eval_every may differ
+        with open(d / "experiment.json", "w") as f:
+            json.dump({"spec": dict(spec, eval_every=every), "calls": [{"argv": argv}]}, f)
+    merged = report.main([f"--results={root},{other}", f"--out={root / 'merged'}",
+                          "--smooth_logs=1"])
+    for key in ("success", "time_to_baseline", "accuracy", "variants"):
+        assert json.dumps(merged[key]) == json.dumps(whole[key])
+    assert merged["success"]["oat"]["seeds"] == 2
+    md = (root / "merged" / "results.md").read_text()
+    assert "python a" in md and "python b" in md                # both records' commands
+    assert report.load_records([str(other)])[1]["calls"] == [{"argv": ["python", "b"]}]
+
+    with pytest.raises(ValueError, match="run oat-s1 is in more than one"):
+        report.load_records([str(root), str(other), str(other)])
+    with open(other / "experiment.json", "w") as f:
+        json.dump({"spec": dict(spec, steps=80), "calls": []}, f)
+    with pytest.raises(ValueError, match=f"{other} holds another experiment.*: its steps differ"):
+        report.load_records([str(root), str(other)])
+    with pytest.raises(FileNotFoundError, match="no_such_dir: no such directory"):
+        report.load_records([str(root), str(root / "no_such_dir")])
+
+
 def test_report_smooths_accuracy_with_a_trailing_mean(handmade):
     root, _ = handmade
     c = {"step": np.array([1, 2, 3, 4]), "wall_s": np.array([1.0, 2, 3, 4]),
