@@ -2,13 +2,11 @@
 
     python experiments/report.py --results=runs/claims[,OTHER_OUT...] \
         [--out=runs/claims/report] [--baseline=patches] [--smooth_logs=10] \
-        [--image_prefix=results/] [--pool_from_step=5000 --pool_against=oat]
+        [--image_prefix=results/] [--pool_from_step=5000 --pool_against=oat] \
+        [--keep=docs/results/records/NAME]
 
 Reads `<results>/results.jsonl` (one row per run and checkpoint step) and each run's
-`<results>/runs/<run>/metrics.jsonl` and `config.json`, and writes under --out. Several
-comma-separated --results (seeds or variants run in other sessions, e.g. the records under
-docs/results/records/) make one report: their run names must differ and their experiments
-agree on all but `eval_every` (`load_records`).
+`<results>/runs/<run>/metrics.jsonl` and `config.json`, and writes under --out:
 
   accuracy_vs_wall.png   training action-token accuracy against training wall time, one
                          line per variant, mean ± std over seeds (a band when > 1 seed)
@@ -16,6 +14,11 @@ agree on all but `eval_every` (`load_records`).
   success_vs_steps.png   eval success against steps, one panel per suite + the average
   summary.json           every number below
   results.md             the fragment for docs/results.md
+
+Several comma-separated --results (seeds or variants run in other sessions, e.g. the records
+under docs/results/records/) make one report: their run names must differ and their
+experiments agree on all but `eval_every` (`load_records`). --keep copies one record's small
+files (`keep_record`) to a directory git keeps.
 
 Definitions:
 - Training wall time at a logged step: the sum over the logged intervals up to it of
@@ -204,6 +207,32 @@ def load_records(results_dirs: Sequence[str]) -> tuple[dict[str, RunData], dict 
         else:
             experiments.append((d, None))
     return runs, merge_experiments(experiments)
+
+
+RECORD_FILES = ("results.jsonl", "experiment.json", "log.jsonl", "status.json")
+RUN_FILES = (JSONL, "config.json")
+
+
+def keep_record(results_dir: str, dest: str) -> list[str]:
+    """Copies the small part of a record that this report reads (plus the driver's log and
+    status) to `dest`, e.g. docs/results/records/NAME: a GPU machine's record outlives the
+    machine and the checkout that way. Returns the copied paths, relative to `dest`."""
+    import shutil
+    if os.path.exists(dest) and os.listdir(dest):
+        raise FileExistsError(f"--keep {dest} is not empty; choose a new name")
+    copied = []
+    runs_dir = os.path.join(results_dir, "runs")
+    names = sorted(os.listdir(runs_dir)) if os.path.isdir(runs_dir) else []
+    for rel in list(RECORD_FILES) + [os.path.join("runs", n, f) for n in names
+                                     for f in RUN_FILES]:
+        src = os.path.join(results_dir, rel)
+        if os.path.isfile(src):
+            os.makedirs(os.path.dirname(os.path.join(dest, rel)), exist_ok=True)
+            shutil.copy2(src, os.path.join(dest, rel))
+            copied.append(rel)
+    if "results.jsonl" not in copied and not any(c.startswith("runs") for c in copied):
+        raise FileNotFoundError(f"{results_dir} holds no sim_claims record")
+    return copied
 
 
 def order_variants(variants: Sequence[str]) -> list[str]:
@@ -629,11 +658,18 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         "step on (e.g. 5000: where the CPU runs begin to succeed)")
     p.add_argument("--pool_against", default="oat",
                    help="the pooled table's reference variant for the binomial SEs")
+    p.add_argument("--keep", default="",
+                   help="also copy the record's small files (what this report reads) to "
+                        "this new dir, e.g. docs/results/records/NAME (one --results only)")
     a = p.parse_args(argv)
     dirs = [d for d in a.results.split(",") if d]
     out = a.out or os.path.join(dirs[0], "report")
     if a.smooth_logs < 1:
         p.error(f"--smooth_logs must be >= 1, got {a.smooth_logs}")
+    if a.keep:
+        if len(dirs) != 1:
+            p.error(f"--keep copies one record; --results names {len(dirs)}")
+        print(f"kept {len(keep_record(dirs[0], a.keep))} files in {a.keep}")
     summary = write_report(dirs, out, baseline=a.baseline, goal_ratio=a.goal_ratio,
                            smooth_logs=a.smooth_logs, image_prefix=a.image_prefix,
                            pool_from_step=a.pool_from_step, pool_against=a.pool_against)

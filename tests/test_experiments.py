@@ -264,6 +264,27 @@ def test_report_merges_records_of_several_out_dirs(handmade, tmp_path_factory):
         report.load_records([str(root), str(root / "no_such_dir")])
 
 
+def test_keep_record_copies_what_the_report_reads_and_nothing_big(handmade, tmp_path_factory):
+    root, _ = handmade
+    whole = report.write_report(str(root), str(root / "report"), smooth_logs=1)
+    os.makedirs(root / "runs" / "oat-s0" / "checkpoints" / "20")
+    (root / "runs" / "oat-s0" / "checkpoints" / "20" / "state").write_bytes(b"x" * 1000)
+    (root / "runs" / "oat-s0" / "train.log").write_text("log")
+    dest = tmp_path_factory.mktemp("kept") / "rec"
+    report.main([f"--results={root}", f"--keep={dest}", f"--out={root / 'r2'}"])
+    kept = sorted(str(p.relative_to(dest)) for p in dest.rglob("*") if p.is_file())
+    assert kept == sorted(["results.jsonl"] + [f"runs/{n}/{f}" for n in
+                                                ("oat-s0", "oat-s1", "patches-s0")
+                                                for f in ("metrics.jsonl", "config.json")])
+    again = report.write_report(str(dest), str(dest / "report"), smooth_logs=1)
+    for key in ("success", "time_to_baseline", "accuracy", "training"):
+        assert json.dumps(again[key]) == json.dumps(whole[key])
+    with pytest.raises(FileExistsError, match="not empty"):
+        report.keep_record(str(root), str(dest))
+    with pytest.raises(FileNotFoundError, match="holds no sim_claims record"):
+        report.keep_record(str(dest / "report"), str(tmp_path_factory.mktemp("e") / "x"))
+
+
 def test_report_smooths_accuracy_with_a_trailing_mean(handmade):
     root, _ = handmade
     c = {"step": np.array([1, 2, 3, 4]), "wall_s": np.array([1.0, 2, 3, 4]),
