@@ -22,9 +22,17 @@
 # 34 s), patches 2000 steps in the first call and the rest (277 s) in the second; evals 106
 # and 138 s. Seeds 1-2 of oat: `VARIANTS=oat SEEDS=1 STAGES=claims ... 410`, ~295 s each on
 # the warm machine. A baseline seed needs ~550 s (its training ~410 s, eval ~140 s); seeds 1
-# and 2 with the dataset ~1,260 s: chained calls of `VARIANTS=patches SEEDS=1,2 STAGES=claims
-# ... 560` until it says complete. Carry runs/claims_sim_256 (this machine's record of the
-# earlier seeds, ~2 MB) so the report on the GPU merges them.
+# and 2 with the dataset ~1,260 s. Session 36 (fresh H100) ran them: `VARIANTS=oat SEEDS=0
+# ... 480` (dataset 63 s, oat 233 s, evals 104 s: 414 s), `VARIANTS=patches SEEDS=1 ... 560`
+# (537 s), `VARIANTS=patches SEEDS=1,2 ... 550` (529 s) and `... 200` (92 s): 1,620 s of
+# the 1,800. Keep each record afterwards: extract claims.tgz into runs/, then
+# `python experiments/report.py --results=runs/claims_sim_256 --keep=docs/results/records/NAME`
+# (runs/ does not reach the next checkout; docs/results/records/ does).
+# Next: the ablations, one seed each, evaluated at step 6000 only (~235 s of training and
+# ~50 s of eval a run): chained calls of `EVERY=6000
+# VARIANTS=single,objects_only,attnpool,grid5,slots15 STAGES=claims ... 560` (~1,500 s with
+# the dataset) until it says complete; report them with the kept oat record:
+# `--results=runs/claims_sim_256,docs/results/records/sim_256_h100_session36`.
 # On the same warm machine (they need the first call's dataset)
 # `STAGES="objects gripper heldout annot annotate" bash bench/gpu_claims.sh` (caps 510 s)
 # and then `STAGES=learned bash bench/gpu_claims.sh` give the full pipeline.

@@ -18,12 +18,12 @@ Full fine-tuning from random init, bf16 compute / fp32 weights, AdamW 3e-4, 500 
 steps, cosine to 10 %, batch 64, OpenVLA's crop augmentation; the four-suite dataset at
 128 px (generated on first use, 50 demos per task; the claims runs use 20).
 
-Expect (one H100, the first command, 6000 steps; docs/results.md, session 35): patches
-1,041 and oat 2,225 training samples/s (17.9 and 9.9 % MFU: a model this small does not fill
-the card at batch 64); action-token accuracy at step 6000 0.619 and 0.622, oat passing the
-baseline's final accuracy after 0.40 of its training wall time; success at step 6000 over
-the four suites' 40 tasks x 5 episodes 2.5 % (patches, 1 seed) and 7.3 ± 0.9 % (oat, 3
-seeds), long 0 % for both.
+Expect (one H100, the first command, 6000 steps; docs/results.md, sessions 35-36): patches
+1,040 and oat 2,225-2,332 training samples/s (18-19 and 10 % MFU: a model this small does
+not fill the card at batch 64); action-token accuracy at step 6000 about 0.62 for both, oat
+passing the baseline's final accuracy after 0.39-0.40 of its training wall time; success at
+step 6000 over the four suites' 40 tasks x 5 episodes 5.3 ± 1.4 % (patches) and 7.3 ± 0.9 %
+(oat), 3 seeds each, seeds spreading 2.5-7.0 % (patches) and 5.5-8.5 % (oat); long ~0 %.
 The helpers for `data.masks='dataset'` must mask the same 16x16 grid
 (`configs/objects_sim.py:grid16`).
 """
