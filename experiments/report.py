@@ -57,7 +57,9 @@ import json
 import math
 import os
 import shlex
+import shutil
 import sys
+import tempfile
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -216,23 +218,32 @@ RUN_FILES = (JSONL, "config.json")
 def keep_record(results_dir: str, dest: str) -> list[str]:
     """Copies the small part of a record that this report reads (plus the driver's log and
     status) to `dest`, e.g. docs/results/records/NAME: a GPU machine's record outlives the
-    machine and the checkout that way. Returns the copied paths, relative to `dest`."""
-    import shutil
+    machine and the checkout that way. All or nothing: the files land in a temporary
+    sibling of `dest` that is renamed at the end. Returns the copied paths, relative to
+    `dest`."""
     if os.path.exists(dest) and os.listdir(dest):
         raise FileExistsError(f"--keep {dest} is not empty; choose a new name")
-    copied = []
     runs_dir = os.path.join(results_dir, "runs")
     names = sorted(os.listdir(runs_dir)) if os.path.isdir(runs_dir) else []
-    for rel in list(RECORD_FILES) + [os.path.join("runs", n, f) for n in names
-                                     for f in RUN_FILES]:
-        src = os.path.join(results_dir, rel)
-        if os.path.isfile(src):
-            os.makedirs(os.path.dirname(os.path.join(dest, rel)), exist_ok=True)
-            shutil.copy2(src, os.path.join(dest, rel))
-            copied.append(rel)
-    if "results.jsonl" not in copied and not any(c.startswith("runs") for c in copied):
+    wanted = [rel for rel in list(RECORD_FILES) + [os.path.join("runs", n, f) for n in names
+                                                   for f in RUN_FILES]
+              if os.path.isfile(os.path.join(results_dir, rel))]
+    if not any(rel == "results.jsonl" or rel.startswith("runs" + os.sep) for rel in wanted):
         raise FileNotFoundError(f"{results_dir} holds no sim_claims record")
-    return copied
+    parent = os.path.dirname(os.path.abspath(dest))
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(dir=parent, prefix=".keep-")
+    try:
+        for rel in wanted:
+            os.makedirs(os.path.dirname(os.path.join(tmp, rel)), exist_ok=True)
+            shutil.copy2(os.path.join(results_dir, rel), os.path.join(tmp, rel))
+        if os.path.exists(dest):
+            os.rmdir(dest)          # empty, checked above
+        os.replace(tmp, dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return wanted
 
 
 def order_variants(variants: Sequence[str]) -> list[str]:
@@ -663,6 +674,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         "this new dir, e.g. docs/results/records/NAME (one --results only)")
     a = p.parse_args(argv)
     dirs = [d for d in a.results.split(",") if d]
+    if not dirs:
+        p.error(f"--results names no directory: {a.results!r}")
     out = a.out or os.path.join(dirs[0], "report")
     if a.smooth_logs < 1:
         p.error(f"--smooth_logs must be >= 1, got {a.smooth_logs}")

@@ -281,8 +281,12 @@ def test_keep_record_copies_what_the_report_reads_and_nothing_big(handmade, tmp_
         assert json.dumps(again[key]) == json.dumps(whole[key])
     with pytest.raises(FileExistsError, match="not empty"):
         report.keep_record(str(root), str(dest))
+    empty = tmp_path_factory.mktemp("e")
     with pytest.raises(FileNotFoundError, match="holds no sim_claims record"):
-        report.keep_record(str(dest / "report"), str(tmp_path_factory.mktemp("e") / "x"))
+        report.keep_record(str(dest / "report"), str(empty / "x"))
+    assert os.listdir(empty) == []                       # nothing half-written
+    assert report.keep_record(str(root), str(empty)) == report.keep_record(   # empty dest: ok
+        str(root), str(empty / "y"))
 
 
 def test_report_smooths_accuracy_with_a_trailing_mean(handmade):
