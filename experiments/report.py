@@ -59,7 +59,6 @@ import os
 import shlex
 import shutil
 import sys
-import tempfile
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -147,6 +146,14 @@ def _visual_tokens(rows: Sequence[dict], config: dict) -> int | None:
     return int(round(r["tokens_per_s"] / r["samples_per_s"])) - int(max_len)
 
 
+def _read_json(path: str) -> Any:
+    """The file's JSON, None if the file is absent (optional parts of a record)."""
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
 def load_runs(results_dir: str) -> dict[str, RunData]:
     """Every run with eval rows or a metrics file, by name."""
     rows = read_jsonl(os.path.join(results_dir, "results.jsonl"))
@@ -160,11 +167,7 @@ def load_runs(results_dir: str) -> dict[str, RunData]:
         variant, seed = ((mine[0]["variant"], int(mine[0]["seed"])) if mine
                          else _split_name(name))
         metrics = read_jsonl(os.path.join(runs_dir, name, JSONL))
-        config = {}
-        cpath = os.path.join(runs_dir, name, "config.json")
-        if os.path.exists(cpath):
-            with open(cpath) as f:
-                config = json.load(f)
+        config = _read_json(os.path.join(runs_dir, name, "config.json")) or {}
         sps = [r["samples_per_s"] for r in metrics if r.get("samples_per_s")]
         out[name] = RunData(name, variant, seed, training_curve(metrics),
                             float(np.mean(sps)) if sps else None,
@@ -202,12 +205,7 @@ def load_records(results_dirs: Sequence[str]) -> tuple[dict[str, RunData], dict 
                 raise ValueError(f"run {name} is in more than one of {list(results_dirs)}; "
                                  "a rerun of a seed needs its own report")
             runs[name] = run
-        epath = os.path.join(d, "experiment.json")
-        if os.path.exists(epath):
-            with open(epath) as f:
-                experiments.append((d, json.load(f)))
-        else:
-            experiments.append((d, None))
+        experiments.append((d, _read_json(os.path.join(d, "experiment.json"))))
     return runs, merge_experiments(experiments)
 
 
@@ -218,9 +216,8 @@ RUN_FILES = (JSONL, "config.json")
 def keep_record(results_dir: str, dest: str) -> list[str]:
     """Copies the small part of a record that this report reads (plus the driver's log and
     status) to `dest`, e.g. docs/results/records/NAME: a GPU machine's record outlives the
-    machine and the checkout that way. All or nothing: the files land in a temporary
-    sibling of `dest` that is renamed at the end. Returns the copied paths, relative to
-    `dest`."""
+    machine and the checkout that way. All or nothing (`fileio.atomic_dir`). Returns the
+    copied paths, relative to `dest`."""
     if os.path.exists(dest) and os.listdir(dest):
         raise FileExistsError(f"--keep {dest} is not empty; choose a new name")
     runs_dir = os.path.join(results_dir, "runs")
@@ -230,19 +227,10 @@ def keep_record(results_dir: str, dest: str) -> list[str]:
               if os.path.isfile(os.path.join(results_dir, rel))]
     if not any(rel == "results.jsonl" or rel.startswith("runs" + os.sep) for rel in wanted):
         raise FileNotFoundError(f"{results_dir} holds no sim_claims record")
-    parent = os.path.dirname(os.path.abspath(dest))
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(dir=parent, prefix=".keep-")
-    try:
+    with fileio.atomic_dir(dest) as tmp:
         for rel in wanted:
             os.makedirs(os.path.dirname(os.path.join(tmp, rel)), exist_ok=True)
             shutil.copy2(os.path.join(results_dir, rel), os.path.join(tmp, rel))
-        if os.path.exists(dest):
-            os.rmdir(dest)          # empty, checked above
-        os.replace(tmp, dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return wanted
 
 

@@ -2,7 +2,8 @@
 
 `atomic_path(path, suffix)` yields a temporary path in the same directory (so the rename is
 atomic on one filesystem); on success the file is made world-readable and renamed over
-`path`, on any error it is removed. The writers below are thin uses of it.
+`path`, on any error it is removed. The writers below are thin uses of it. `atomic_dir(path)`
+does the same for a directory built file by file.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import tempfile
 from typing import Any, Iterator
 
@@ -32,6 +34,26 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[str]:
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike) -> Iterator[str]:
+    """A temp directory next to `path`; renamed to `path` when the block exits cleanly, so
+    `path` appears whole or not at all. `path` must be absent or an empty directory."""
+    path = os.fspath(path)
+    if os.path.exists(path) and os.listdir(path):
+        raise FileExistsError(f"{path} is not empty")
+    parent = os.path.dirname(os.path.abspath(path))
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(dir=parent, prefix=".tmp-")
+    try:
+        yield tmp
+        os.chmod(tmp, 0o755)
+        if os.path.exists(path):
+            os.rmdir(path)          # empty, checked above
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:

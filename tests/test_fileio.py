@@ -28,3 +28,22 @@ def test_failure_keeps_old_file_and_leaves_no_temp(tmp_path):
             raise RuntimeError("killed mid-write")
     assert p.read_text() == "old"
     assert sorted(os.listdir(tmp_path)) == ["a.txt"]
+
+
+def test_atomic_dir_appears_whole_or_not_at_all(tmp_path):
+    d = tmp_path / "rec"
+    with pytest.raises(RuntimeError):
+        with fileio.atomic_dir(d) as tmp:
+            with open(os.path.join(tmp, "a.txt"), "w") as f:
+                f.write("half")
+            raise RuntimeError("killed mid-copy")
+    assert os.listdir(tmp_path) == []                     # no d, no temp dir
+    os.makedirs(d)                                        # an empty dir may be replaced
+    with fileio.atomic_dir(d) as tmp:
+        assert not os.path.exists(d / "a.txt")
+        with open(os.path.join(tmp, "a.txt"), "w") as f:
+            f.write("whole")
+    assert (d / "a.txt").read_text() == "whole" and os.listdir(tmp_path) == ["rec"]
+    with pytest.raises(FileExistsError, match="is not empty"):
+        with fileio.atomic_dir(d):
+            pass
