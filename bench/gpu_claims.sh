@@ -28,11 +28,11 @@
 # the 1,800. Keep each record afterwards: extract claims.tgz into runs/, then
 # `python experiments/report.py --results=runs/claims_sim_256 --keep=docs/results/records/NAME`
 # (runs/ does not reach the next checkout; docs/results/records/ does).
-# Next: the ablations, one seed each, evaluated at step 6000 only (~235 s of training and
-# ~50 s of eval a run): chained calls of `EVERY=6000
-# VARIANTS=single,objects_only,attnpool,grid5,slots15 STAGES=claims ... 560` (~1,500 s with
-# the dataset) until it says complete; report them with the kept oat record:
-# `--results=runs/claims_sim_256,docs/results/records/sim_256_h100_session36`.
+# Session 37 (one H200) ran the ablations, one seed each, evaluated at step 6000 only:
+# `EVERY=6000 VARIANTS=single,objects_only,attnpool,grid5,slots15 STAGES=claims ... 545`,
+# `... 550`, `... 575` (dataset 106 s; trainings 208-380 s, evals 55-84 s each), grid5 in a
+# fourth call with its own --out; 1,725 s. slots15 is left: `EVERY=6000 VARIANTS=slots15
+# STAGES=claims ... 560` (~400 s with the dataset) fits beside the helper stages below.
 # On the same warm machine (they need the first call's dataset)
 # `STAGES="objects gripper heldout annot annotate" bash bench/gpu_claims.sh` (caps 510 s)
 # and then `STAGES=learned bash bench/gpu_claims.sh` give the full pipeline.

@@ -24,6 +24,8 @@ not fill the card at batch 64); action-token accuracy at step 6000 about 0.62 fo
 passing the baseline's final accuracy after 0.39-0.40 of its training wall time; success at
 step 6000 over the four suites' 40 tasks x 5 episodes 5.3 ± 1.4 % (patches) and 7.3 ± 0.9 %
 (oat), 3 seeds each, seeds spreading 2.5-7.0 % (patches) and 5.5-8.5 % (oat); long ~0 %.
+The ablations (`:single` etc., one H200, seed 0, session 37): single 0 %, objects_only
+13.0 %, attnpool 9.0 %, grid5 14.5 %; training accuracy 0.578 for single, 0.622-0.623 else.
 The helpers for `data.masks='dataset'` must mask the same 16x16 grid
 (`configs/objects_sim.py:grid16`).
 """

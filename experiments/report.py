@@ -12,6 +12,8 @@ Reads `<results>/results.jsonl` (one row per run and checkpoint step) and each r
                          line per variant, mean ± std over seeds (a band when > 1 seed)
   accuracy_vs_steps.png  the same against steps
   success_vs_steps.png   eval success against steps, one panel per suite + the average
+  success_by_suite.png   the table's success per suite and on average, one bar per variant
+                         with its SE (ablations evaluated at one checkpoint read best here)
   summary.json           every number below
   results.md             the fragment for docs/results.md
 
@@ -506,6 +508,36 @@ def plot_success(summary: dict, path: str) -> None:
     _save(fig, path)
 
 
+def plot_success_bars(summary: dict, path: str) -> None:
+    """The success table as grouped bars: per suite (+ the average) one bar per variant at
+    its table step, with the table's SE as error bar."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = list(summary["suites"]) + [AVERAGE]
+    rows = {v: s["table"] for v, s in summary["success"].items() if s["table"]}
+    colors = _colors(summary["variants"])
+    width = 0.8 / max(1, len(rows))
+    fig, ax = plt.subplots(figsize=(1.2 + 1.6 * len(groups), 3.4))
+    top = 0.0
+    for i, (v, table) in enumerate(rows.items()):
+        x = np.arange(len(groups)) + (i - (len(rows) - 1) / 2) * width
+        cells = [table.get(g) for g in groups]
+        mean = [np.nan if c is None else c["mean"] for c in cells]
+        se = [0.0 if c is None else c["se"] for c in cells]
+        ax.bar(x, mean, width, yerr=se, capsize=2, color=colors[v], label=v)
+        top = max([top] + [m + e for m, e in zip(mean, se) if np.isfinite(m)])
+    ax.set_ylim(0.0, 1.35 * top if top > 0 else 1.0)  # headroom for the legend
+    ax.set_xticks(np.arange(len(groups)), groups)
+    ax.set_ylabel("success rate")
+    ax.grid(alpha=0.3, axis="y")
+    if rows:
+        ax.legend(fontsize=8, ncol=min(6, len(rows)), loc="upper center")
+    fig.tight_layout()
+    _save(fig, path)
+
+
 def _pct(mean: float, se: float) -> str:
     return f"{100 * mean:.1f} ± {100 * se:.1f}"
 
@@ -612,7 +644,8 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
     lines += _pooled_markdown(summary)
     lines += ["", f"![action-token accuracy vs wall time]({image_prefix}accuracy_vs_wall.png)",
               f"![action-token accuracy vs steps]({image_prefix}accuracy_vs_steps.png)",
-              f"![success vs steps]({image_prefix}success_vs_steps.png)", ""]
+              f"![success vs steps]({image_prefix}success_vs_steps.png)",
+              f"![success per suite]({image_prefix}success_by_suite.png)", ""]
     calls = (experiment or {}).get("calls", [])
     if calls:
         lines += ["Commands:", "", "```"] + [shlex.join(c["argv"]) for c in calls] + ["```", ""]
@@ -635,6 +668,7 @@ def write_report(results_dir: str | Sequence[str], out_dir: str, *,
     plot_accuracy(summary, "wall_s", os.path.join(out_dir, "accuracy_vs_wall.png"))
     plot_accuracy(summary, "step", os.path.join(out_dir, "accuracy_vs_steps.png"))
     plot_success(summary, os.path.join(out_dir, "success_vs_steps.png"))
+    plot_success_bars(summary, os.path.join(out_dir, "success_by_suite.png"))
     fileio.write_json(os.path.join(out_dir, "summary.json"), summary)
     fileio.write_text(os.path.join(out_dir, "results.md"),
                       markdown(summary, experiment, image_prefix))

@@ -157,7 +157,8 @@ def test_report_numbers_on_handmade_runs(handmade):
     assert "| 45.0 | 1.000 | - | (baseline) |" in md
     assert report._per_seed({0: 0.25, 1: None, 2: 0.5}) == "0.250-0.500, 1 not reached"
     assert report._per_seed({0: None, 1: None}) == "2 not reached"
-    for png in ("accuracy_vs_wall.png", "accuracy_vs_steps.png", "success_vs_steps.png"):
+    for png in ("accuracy_vs_wall.png", "accuracy_vs_steps.png", "success_vs_steps.png",
+                "success_by_suite.png"):
         assert (root / "report" / png).read_bytes()[:4] == b"\x89PNG"
     assert json.loads((root / "report" / "summary.json").read_text())["variants"] == [
         "patches", "oat"]
