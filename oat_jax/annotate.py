@@ -305,21 +305,46 @@ def _annotate_file(task: hdf5.TaskFile, annotator: Annotator, batch_size: int,
     return masks, kps
 
 
+ANNOTATION_KEYS = (hdf5.OBJECT_MASKS, hdf5.GRIPPER_KP)
+
+
+def is_annotated(task: hdf5.TaskFile) -> bool:
+    """Whether every demo of the file has both annotation keys."""
+    return all(task.has(k, d) for d in range(task.num_demos) for k in ANNOTATION_KEYS)
+
+
 def annotate_dataset(dataset_dir: str, annotator: Annotator, batch_size: int, *,
                      image_key: str = hdf5.AGENTVIEW_RGB, flip_vertical: bool = False,
-                     overwrite: bool = False, progress: bool = True) -> dict[str, int]:
+                     overwrite: bool = False, resume: bool = False,
+                     progress: bool = True) -> dict[str, int]:
     """Adds obs/object_masks (T, N, Hp*Wp) float16 and obs/gripper_kp (T, 3) float32
     [x, y, valid] to every demo of every `*.hdf5` under `dataset_dir` (or one file).
 
     Each file is rewritten atomically by `hdf5.append_annotations` once all its frames are
-    annotated. flip_vertical: read images upright from real (upside-down) LIBERO files;
-    keypoints are then in upright-image pixels. overwrite: replace existing annotations.
+    annotated (once per key: a crash between the two leaves a file with masks only).
+    flip_vertical: read images upright from real (upside-down) LIBERO files; keypoints are
+    then in upright-image pixels. overwrite: replace existing annotations. resume: continue
+    an interrupted run: files already annotated in full are skipped, the rest (partly
+    annotated ones included) are annotated anew.
 
-    Returns {'files', 'demos', 'frames'} counts.
+    Returns {'files', 'demos', 'frames'} counts of the files annotated, and 'skipped' files.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if overwrite and resume:
+        raise ValueError("overwrite and resume exclude each other: overwrite redoes every "
+                         "file, resume only those not annotated in full")
     tasks = hdf5.open_dataset(dataset_dir, flip_vertical=flip_vertical)
+    skipped = 0
+    if resume:
+        todo = []
+        for task in tasks:
+            with task:
+                done = is_annotated(task)
+            skipped += done
+            if not done:
+                todo.append(task)
+        tasks = todo
     total = sum(t.total for t in tasks)
     bar = tqdm(total=total, unit="frame", desc="annotate", disable=not progress)
     demos = 0
@@ -327,12 +352,13 @@ def annotate_dataset(dataset_dir: str, annotator: Annotator, batch_size: int, *,
         for task in tasks:
             with task:
                 masks, kps = _annotate_file(task, annotator, batch_size, image_key, bar)
-            hdf5.append_annotations(task.path, hdf5.OBJECT_MASKS, masks, overwrite=overwrite)
-            hdf5.append_annotations(task.path, hdf5.GRIPPER_KP, kps, overwrite=overwrite)
+            # resume: a file reaching here is not annotated in full; what it has is replaced
+            for key, arrays in zip(ANNOTATION_KEYS, (masks, kps)):
+                hdf5.append_annotations(task.path, key, arrays, overwrite=overwrite or resume)
             demos += task.num_demos
     finally:
         bar.close()
-    return {"files": len(tasks), "demos": demos, "frames": total}
+    return {"files": len(tasks), "demos": demos, "frames": total, "skipped": skipped}
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -349,6 +375,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--flip_vertical", action="store_true",
                    help="real LIBERO files (stored upside down)")
     p.add_argument("--overwrite", action="store_true", help="replace existing annotations")
+    p.add_argument("--resume", action="store_true",
+                   help="skip files already annotated in full (an interrupted run continues)")
     p.add_argument("--progress", type=int, default=1)
     return p.parse_args(argv)
 
@@ -361,10 +389,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, int]:
                                mask_grid=(args.grid, args.grid) if args.grid else None)
     summary = annotate_dataset(args.data, annotator, args.batch_size,
                                flip_vertical=args.flip_vertical, overwrite=args.overwrite,
-                               progress=bool(args.progress))
+                               resume=args.resume, progress=bool(args.progress))
     print(f"annotated {summary['frames']} frames of {summary['demos']} demos in "
-          f"{summary['files']} files under {args.data} (masks: {annotator.n_slots} x "
-          f"{annotator.num_patches} patches)")
+          f"{summary['files']} files under {args.data} ({summary['skipped']} already done; "
+          f"masks: {annotator.n_slots} x {annotator.num_patches} patches)")
     return summary
 
 

@@ -57,7 +57,7 @@ def test_annotate_dataset_matches_direct_model_calls(tmp_path, models):
     annotator = annotate.make_annotator(encoder_apply, obj, grip, encoder_params=w)
     summary = annotate.annotate_dataset(str(tmp_path), annotator, batch_size=4,
                                         progress=False)
-    assert summary == {"files": 2, "demos": 3, "frames": 10}
+    assert summary == {"files": 2, "demos": 3, "frames": 10, "skipped": 0}
 
     # Reference: the models called directly, once, on all frames (jitted for speed).
     obj_def, obj_state = nnx.split(obj)
@@ -92,6 +92,42 @@ def test_annotate_dataset_matches_direct_model_calls(tmp_path, models):
         annotate.annotate_dataset(str(tmp_path), annotator, batch_size=4, progress=False)
     annotate.annotate_dataset(str(tmp_path / "sub" / "b.hdf5"), annotator, batch_size=4,
                               overwrite=True, progress=False)
+
+
+def test_annotate_resume_skips_done_files_and_redoes_partial_ones(tmp_path, models):
+    """An interrupted run: a.hdf5 annotated in full, b.hdf5 with masks only (a crash
+    between its two atomic writes), c.hdf5 untouched. resume leaves a's bytes as they are
+    and gives b and c what a fresh run gives them."""
+    obj, grip, w = models
+    annotator = annotate.make_annotator(encoder_apply, obj, grip, encoder_params=w)
+    demos = {"a": [_demo(4, 0)], "b": [_demo(3, 1), _demo(2, 2)], "c": [_demo(5, 3)]}
+    fresh, run = tmp_path / "fresh", tmp_path / "run"
+    for root in (fresh, run):
+        for name, ds in demos.items():
+            hdf5.write_task_file(root / f"{name}.hdf5", ds, {"language_instruction": name})
+    annotate.annotate_dataset(str(fresh), annotator, batch_size=4, progress=False)
+    annotate.annotate_dataset(str(run / "a.hdf5"), annotator, batch_size=4, progress=False)
+    with hdf5.TaskFile(fresh / "b.hdf5") as t:
+        wrong = [np.zeros_like(t.read(i, hdf5.OBJECT_MASKS)) for i in range(t.num_demos)]
+    hdf5.append_annotations(run / "b.hdf5", hdf5.OBJECT_MASKS, wrong)   # masks only
+    a_bytes = (run / "a.hdf5").read_bytes()
+
+    with pytest.raises(ValueError, match="exclude each other"):
+        annotate.annotate_dataset(str(run), annotator, 4, overwrite=True, resume=True)
+    summary = annotate.annotate_dataset(str(run), annotator, batch_size=4, resume=True,
+                                        progress=False)
+    assert summary == {"files": 2, "demos": 3, "frames": 10, "skipped": 1}
+    assert (run / "a.hdf5").read_bytes() == a_bytes
+    for name, ds in demos.items():
+        with hdf5.TaskFile(fresh / f"{name}.hdf5") as want, \
+                hdf5.TaskFile(run / f"{name}.hdf5") as got:
+            assert annotate.is_annotated(got)
+            for i in range(len(ds)):
+                for key in annotate.ANNOTATION_KEYS:
+                    np.testing.assert_array_equal(got.read(i, key), want.read(i, key))
+    again = annotate.annotate_dataset(str(run), annotator, batch_size=4, resume=True,
+                                      progress=False)
+    assert again == {"files": 0, "demos": 0, "frames": 0, "skipped": 3}
 
 
 def test_annotate_features_inside_jit_and_shared_backbone(models):
