@@ -351,7 +351,13 @@ class Estimates:
         return self._cost("train", variant, steps)
 
     def eval_s(self, variant: str, checkpoints: int) -> float | None:
-        return self._cost("eval", variant, checkpoints)
+        """Before any eval is seen: at least a process start and a compile, the smallest
+        training overhead seen (so a call's last seconds do not start an eval that cannot
+        finish)."""
+        cost = self._cost("eval", variant, checkpoints)
+        if cost is None and self.costs["train"]:
+            cost = min(o for x in self.costs["train"].values() for o, _ in x)
+        return cost
 
 
 def train_loop_seconds(workdir: str, start: int, end: int) -> float:

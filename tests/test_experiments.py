@@ -317,6 +317,24 @@ def test_report_smooths_accuracy_with_a_trailing_mean(handmade):
         report.main([f"--results={root}", "--smooth_logs=0"])
 
 
+def test_estimates_take_the_largest_costs_seen_and_floor_an_unseen_eval():
+    ev = [{"event": "train", "variant": "a", "rc": 0, "overhead_s": 90.0, "per_unit_s": 0.04},
+          {"event": "train", "variant": "a", "rc": 0, "overhead_s": 50.0, "per_unit_s": 0.05},
+          {"event": "train", "variant": "b", "rc": 0, "overhead_s": 70.0, "per_unit_s": 0.02},
+          {"event": "train", "variant": "b", "rc": 1, "overhead_s": 1.0, "per_unit_s": 9.0}]
+    est = sim_claims.Estimates(ev)
+    assert est.train_s("a", 100) == pytest.approx(90.0 + 0.05 * 100)   # its own history
+    assert est.train_s("c", 100) == pytest.approx(90.0 + 0.05 * 100)   # everyone's
+    assert est.train_s("b", 100) == pytest.approx(70.0 + 0.02 * 100)   # failed run ignored
+    # no eval seen yet: the smallest training overhead (a process start and a compile)
+    assert est.eval_s("a", 1) == pytest.approx(50.0)
+    est = sim_claims.Estimates(ev + [{"event": "eval", "variant": "b", "rc": 0,
+                                      "overhead_s": 30.0, "per_unit_s": 20.0}])
+    assert est.eval_s("a", 2) == pytest.approx(30.0 + 2 * 20.0)
+    assert sim_claims.Estimates([]).eval_s("a", 1) is None
+    assert sim_claims.Estimates([]).train_s("a", 1) is None
+
+
 def test_driver_validates_before_running(tmp_path, capsys):
     assert sim_claims.checkpoint_steps(10, 4) == [4, 8, 10]
     assert sim_claims.checkpoint_steps(4, 2) == [2, 4]
