@@ -33,11 +33,15 @@
 # `... 550`, `... 575` (dataset 106 s; trainings 208-380 s, evals 55-84 s each), grid5 in a
 # fourth call with its own --out; 1,725 s. slots15 is left: `EVERY=6000 VARIANTS=slots15
 # STAGES=claims ... 560` (~400 s with the dataset) fits beside the helper stages below.
-# On the same warm machine (they need the first call's dataset)
-# `STAGES="objects gripper heldout annot annotate" bash bench/gpu_claims.sh` (caps 510 s)
-# and then `STAGES=learned bash bench/gpu_claims.sh` give the full pipeline.
+# Next (never run on a GPU; every stage ran end to end on CPU in session 37 with DATA_DIR=
+# data/dry DEMOS=1 SUITES=spatial EPISODES=1 STEPS=4 EVERY=4 WARMUP=1 VARIANTS=oat and
+# HELPER_STEPS 4): the slots15 call above, then on the same warm machine (they need its
+# dataset) `STAGES="objects gripper heldout annot" bash bench/gpu_claims.sh` (caps 390 s),
+# `STAGES=annotate ...` (cap 200 s; rerun it if it is cut: it resumes) and `EVERY=6000
+# STAGES=learned ...` (cap 420 s): the full pipeline, oat on the helpers' outputs.
 #
 #   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000 VARIANTS=oat,patches SEEDS=0] \
+#   [DATA_DIR=data/sim20 DEMOS=20 SUITES=spatial,object,goal,long EPISODES=5 WARMUP=] \
 #     bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
 set -u
 source "$(dirname "$0")/gpu_stage.sh"
@@ -49,25 +53,28 @@ case "$NAME" in  # the helpers' grid must be the VLA's (image_size / patch_size)
   *) echo "gpu_claims.sh: no helper grid known for $CONFIG" >&2; exit 2 ;;
 esac
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
-DATA="('data/sim20',)"
+DATA_DIR=${DATA_DIR:-data/sim20}; DATA="('$DATA_DIR',)"; DEMOS=${DEMOS:-20}
+SUITES=${SUITES:-spatial,object,goal,long}; EPISODES=${EPISODES:-5}
+# WARMUP: a shorter LR warmup for runs shorter than the configs' (a CPU dry run of the stages)
+HWARM=${WARMUP:-200}; WARM=${WARMUP:+--set train.warmup=$WARMUP}
 VARIANTS=${VARIANTS:-oat,patches}; SEEDS=${SEEDS:-0}
-EVAL="--steps=$STEPS --eval_every=$EVERY --episodes_per_task=5 \
-  --suites=spatial,object,goal,long --eval_batch_size=200"
+EVAL="--steps=$STEPS --eval_every=$EVERY --episodes_per_task=$EPISODES \
+  --suites=$SUITES --eval_batch_size=200"
 # train.py's random init per threefry lowering (bench/init_compile.py): session 33's
 # sim_256 init compiled for 3 min 43 s with XLA's inlined hash; the kernel is now automatic.
 stage init 200 python bench/init_compile.py --config=configs/sim_small.py \
   --lowerings=kernel,default --out="$OUT/init.jsonl"
 stage claims $((CLAIMS_S + 15)) python experiments/sim_claims.py --config="$CONFIG" \
   --variants="$VARIANTS" --seeds="$SEEDS" $EVAL --out="runs/claims_$NAME" --time_budget_s="$CLAIMS_S" \
-  --allow_partial --train_first \
-  --set "data.paths=$DATA" --set data.generate.demos_per_task=20 \
+  --allow_partial --train_first $WARM \
+  --set "data.paths=$DATA" --set data.generate.demos_per_task=$DEMOS \
   --set data.generate.batch_size=400 --set data.generate.videos=False
 H="--config.data.paths=$DATA --config.data.generate.enabled=False --config.train.steps=$HSTEPS \
-  --config.train.warmup=200 --config.train.log_every=100 --config.train.ckpt_every=$HSTEPS \
+  --config.train.warmup=$HWARM --config.train.log_every=100 --config.train.ckpt_every=$HSTEPS \
   --config.train.tqdm=False"
 stage objects 150 python train.py --config="$OBJECTS" --workdir="runs/objects_$NAME" $H
 stage gripper 120 python train.py --config=configs/gripper_sim.py --workdir=runs/gripper $H
-stage heldout 60 python -m oat_jax.sim.generate --suites=spatial,object,goal,long \
+stage heldout 60 python -m oat_jax.sim.generate --suites=$SUITES \
   --demos_per_task=1 --resolution=128 --out=data/heldout128 --seed=7 --batch_size=400 --videos=0
 stage annot 60 python -m oat_jax.annotator_eval --objects="runs/objects_$NAME" \
   --gripper=runs/gripper --data=data/heldout128 --out="runs/annotator_eval_$NAME" \
@@ -75,16 +82,18 @@ stage annot 60 python -m oat_jax.annotator_eval --objects="runs/objects_$NAME" \
 # The paper's full pipeline: oat on the helpers' masks and keypoints instead of the
 # simulator's labels (a copy of the dataset annotated by oat_jax.annotate on the VLA's
 # grid), evaluated with both helpers inside the control loop. Its own --out, so the oracle
-# experiment's record stays as it is.
-stage annotate 120 bash -c "rm -rf data/sim20_$NAME && cp -r data/sim20 data/sim20_$NAME \
-  && python -m oat_jax.annotate --objects=runs/objects_$NAME --gripper=runs/gripper \
-  --data=data/sim20_$NAME --grid=$GRID"
+# experiment's record stays as it is. Resumable: the copy is made once (whole or not at
+# all) and a stage cut by its cap continues with the files not yet annotated in full.
+ANN=${DATA_DIR}_$NAME
+stage annotate 200 bash -c "{ [ -d $ANN ] || { rm -rf $ANN.tmp && cp -r $DATA_DIR $ANN.tmp \
+  && mv $ANN.tmp $ANN; }; } && python -m oat_jax.annotate --objects=runs/objects_$NAME \
+  --gripper=runs/gripper --data=$ANN --grid=$GRID --batch_size=256 --resume"
 stage learned 420 python experiments/sim_claims.py --config="$CONFIG" --variants=oat --seeds=0 $EVAL \
-  --out="runs/claims_${NAME}_learned" --time_budget_s=400 \
-  --set "data.paths=('data/sim20_$NAME',)" --set data.masks=dataset \
+  --out="runs/claims_${NAME}_learned" --time_budget_s=400 $WARM \
+  --set "data.paths=('$ANN',)" --set data.masks=dataset \
   --set data.keypoints=dataset --set data.generate.enabled=False \
   --annotator_objects="runs/objects_$NAME" --annotator_gripper=runs/gripper
 tar czf "$OUT/claims.tgz" --exclude=checkpoints --exclude=tb --exclude=xla_cache \
   runs/claims_* runs/annotator_eval_* runs/objects_*/metrics.jsonl \
-  runs/gripper/metrics.jsonl data/sim20/dataset_info.json 2>/dev/null
+  runs/gripper/metrics.jsonl $DATA_DIR/dataset_info.json 2>/dev/null
 ls -la "$OUT"; tail -n 30 "$OUT/stages.log"
