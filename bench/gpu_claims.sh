@@ -38,7 +38,10 @@
 # HELPER_STEPS 4): the slots15 call above, then on the same warm machine (they need its
 # dataset) `STAGES="objects gripper heldout annot" bash bench/gpu_claims.sh` (caps 390 s),
 # `STAGES=annotate ...` (cap 200 s; rerun it if it is cut: it resumes) and `EVERY=6000
-# STAGES=learned ...` (cap 420 s): the full pipeline, oat on the helpers' outputs.
+# STAGES=learned ...` (cap 420 s): the full pipeline, oat on the helpers' outputs. If time
+# is left: `python bench/train_throughput.py --sizes=sim_256 --tokenizers=oat,objects,single,
+# oat_attnpool --modes=full --batches=64` (~2 min) asks whether session 37's slow single and
+# objects_only runs were the variants (odd sequence lengths) or the machine.
 #
 #   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000 VARIANTS=oat,patches SEEDS=0] \
 #   [DATA_DIR=data/sim20 DEMOS=20 SUITES=spatial,object,goal,long EPISODES=5 WARMUP=] \
