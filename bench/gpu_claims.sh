@@ -33,9 +33,9 @@
 # `... 550`, `... 575` (dataset 106 s; trainings 208-380 s, evals 55-84 s each), grid5 in a
 # fourth call with its own --out; 1,725 s. slots15 is left: `EVERY=6000 VARIANTS=slots15
 # STAGES=claims ... 560` (~400 s with the dataset) fits beside the helper stages below.
-# Next (never run on a GPU; every stage ran end to end on CPU in session 37 with DATA_DIR=
-# data/dry DEMOS=1 SUITES=spatial EPISODES=1 STEPS=4 EVERY=4 WARMUP=1 VARIANTS=oat and
-# HELPER_STEPS 4): the slots15 call above, then on the same warm machine (they need its
+# Next (never run on a GPU; every stage ran end to end on CPU in session 37 with RUNS=
+# runs/dry DATA_DIR=data/dry DEMOS=1 SUITES=spatial EPISODES=1 STEPS=4 EVERY=4 WARMUP=1
+# VARIANTS=oat and HELPER_STEPS 4, docs/results.md): the slots15 call above, then on the same warm machine (they need its
 # dataset) `STAGES="objects gripper heldout annot" bash bench/gpu_claims.sh` (caps 390 s),
 # `STAGES=annotate ...` (cap 200 s; rerun it if it is cut: it resumes) and `EVERY=6000
 # STAGES=learned ...` (cap 420 s): the full pipeline, oat on the helpers' outputs. If time
@@ -45,6 +45,7 @@
 #
 #   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000 VARIANTS=oat,patches SEEDS=0] \
 #   [DATA_DIR=data/sim20 DEMOS=20 SUITES=spatial,object,goal,long EPISODES=5 WARMUP=] \
+#   [RUNS=runs] \
 #     bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
 set -u
 source "$(dirname "$0")/gpu_stage.sh"
@@ -58,6 +59,8 @@ esac
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 DATA_DIR=${DATA_DIR:-data/sim20}; DATA="('$DATA_DIR',)"; DEMOS=${DEMOS:-20}
 SUITES=${SUITES:-spatial,object,goal,long}; EPISODES=${EPISODES:-5}
+# RUNS, and the held-out episodes beside DATA_DIR: a dry run's outputs stay apart from a real one's
+RUNS=${RUNS:-runs}; HELDOUT=${DATA_DIR}_heldout128
 # WARMUP: a shorter LR warmup for runs shorter than the configs' (a CPU dry run of the stages)
 HWARM=${WARMUP:-200}; WARM=${WARMUP:+--set train.warmup=$WARMUP}
 VARIANTS=${VARIANTS:-oat,patches}; SEEDS=${SEEDS:-0}
@@ -68,19 +71,19 @@ EVAL="--steps=$STEPS --eval_every=$EVERY --episodes_per_task=$EPISODES \
 stage init 200 python bench/init_compile.py --config=configs/sim_small.py \
   --lowerings=kernel,default --out="$OUT/init.jsonl"
 stage claims $((CLAIMS_S + 15)) python experiments/sim_claims.py --config="$CONFIG" \
-  --variants="$VARIANTS" --seeds="$SEEDS" $EVAL --out="runs/claims_$NAME" --time_budget_s="$CLAIMS_S" \
+  --variants="$VARIANTS" --seeds="$SEEDS" $EVAL --out="$RUNS/claims_$NAME" --time_budget_s="$CLAIMS_S" \
   --allow_partial --train_first $WARM \
   --set "data.paths=$DATA" --set data.generate.demos_per_task=$DEMOS \
   --set data.generate.batch_size=400 --set data.generate.videos=False
 H="--config.data.paths=$DATA --config.data.generate.enabled=False --config.train.steps=$HSTEPS \
   --config.train.warmup=$HWARM --config.train.log_every=100 --config.train.ckpt_every=$HSTEPS \
   --config.train.tqdm=False"
-stage objects 150 python train.py --config="$OBJECTS" --workdir="runs/objects_$NAME" $H
-stage gripper 120 python train.py --config=configs/gripper_sim.py --workdir=runs/gripper $H
+stage objects 150 python train.py --config="$OBJECTS" --workdir="$RUNS/objects_$NAME" $H
+stage gripper 120 python train.py --config=configs/gripper_sim.py --workdir=$RUNS/gripper $H
 stage heldout 60 python -m oat_jax.sim.generate --suites=$SUITES \
-  --demos_per_task=1 --resolution=128 --out=data/heldout128 --seed=7 --batch_size=400 --videos=0
-stage annot 60 python -m oat_jax.annotator_eval --objects="runs/objects_$NAME" \
-  --gripper=runs/gripper --data=data/heldout128 --out="runs/annotator_eval_$NAME" \
+  --demos_per_task=1 --resolution=128 --out=$HELDOUT --seed=7 --batch_size=400 --videos=0
+stage annot 60 python -m oat_jax.annotator_eval --objects="$RUNS/objects_$NAME" \
+  --gripper=$RUNS/gripper --data=$HELDOUT --out="$RUNS/annotator_eval_$NAME" \
   --episodes_per_task=1
 # The paper's full pipeline: oat on the helpers' masks and keypoints instead of the
 # simulator's labels (a copy of the dataset annotated by oat_jax.annotate on the VLA's
@@ -89,14 +92,14 @@ stage annot 60 python -m oat_jax.annotator_eval --objects="runs/objects_$NAME" \
 # all) and a stage cut by its cap continues with the files not yet annotated in full.
 ANN=${DATA_DIR}_$NAME
 stage annotate 200 bash -c "{ [ -d $ANN ] || { rm -rf $ANN.tmp && cp -r $DATA_DIR $ANN.tmp \
-  && mv $ANN.tmp $ANN; }; } && python -m oat_jax.annotate --objects=runs/objects_$NAME \
-  --gripper=runs/gripper --data=$ANN --grid=$GRID --batch_size=256 --resume"
+  && mv $ANN.tmp $ANN; }; } && python -m oat_jax.annotate --objects=$RUNS/objects_$NAME \
+  --gripper=$RUNS/gripper --data=$ANN --grid=$GRID --batch_size=256 --resume"
 stage learned 420 python experiments/sim_claims.py --config="$CONFIG" --variants=oat --seeds=0 $EVAL \
-  --out="runs/claims_${NAME}_learned" --time_budget_s=400 $WARM \
+  --out="$RUNS/claims_${NAME}_learned" --time_budget_s=400 $WARM \
   --set "data.paths=('$ANN',)" --set data.masks=dataset \
   --set data.keypoints=dataset --set data.generate.enabled=False \
-  --annotator_objects="runs/objects_$NAME" --annotator_gripper=runs/gripper
+  --annotator_objects="$RUNS/objects_$NAME" --annotator_gripper=$RUNS/gripper
 tar czf "$OUT/claims.tgz" --exclude=checkpoints --exclude=tb --exclude=xla_cache \
-  runs/claims_* runs/annotator_eval_* runs/objects_*/metrics.jsonl \
-  runs/gripper/metrics.jsonl $DATA_DIR/dataset_info.json 2>/dev/null
+  $RUNS/claims_* $RUNS/annotator_eval_* $RUNS/objects_*/metrics.jsonl \
+  $RUNS/gripper/metrics.jsonl $DATA_DIR/dataset_info.json 2>/dev/null
 ls -la "$OUT"; tail -n 30 "$OUT/stages.log"
