@@ -305,12 +305,9 @@ def _annotate_file(task: hdf5.TaskFile, annotator: Annotator, batch_size: int,
     return masks, kps
 
 
-ANNOTATION_KEYS = (hdf5.OBJECT_MASKS, hdf5.GRIPPER_KP)
-
-
 def is_annotated(task: hdf5.TaskFile) -> bool:
     """Whether every demo of the file has both annotation keys."""
-    return all(task.has(k, d) for d in range(task.num_demos) for k in ANNOTATION_KEYS)
+    return all(task.has(k, d) for d in range(task.num_demos) for k in hdf5.ANNOTATION_KEYS)
 
 
 def annotate_dataset(dataset_dir: str, annotator: Annotator, batch_size: int, *,
@@ -353,7 +350,7 @@ def annotate_dataset(dataset_dir: str, annotator: Annotator, batch_size: int, *,
             with task:
                 masks, kps = _annotate_file(task, annotator, batch_size, image_key, bar)
             # resume: a file reaching here is not annotated in full; what it has is replaced
-            for key, arrays in zip(ANNOTATION_KEYS, (masks, kps)):
+            for key, arrays in ((hdf5.OBJECT_MASKS, masks), (hdf5.GRIPPER_KP, kps)):
                 hdf5.append_annotations(task.path, key, arrays, overwrite=overwrite or resume)
             demos += task.num_demos
     finally:

@@ -123,7 +123,7 @@ def test_annotate_resume_skips_done_files_and_redoes_partial_ones(tmp_path, mode
                 hdf5.TaskFile(run / f"{name}.hdf5") as got:
             assert annotate.is_annotated(got)
             for i in range(len(ds)):
-                for key in annotate.ANNOTATION_KEYS:
+                for key in hdf5.ANNOTATION_KEYS:
                     np.testing.assert_array_equal(got.read(i, key), want.read(i, key))
     again = annotate.annotate_dataset(str(run), annotator, batch_size=4, resume=True,
                                       progress=False)
