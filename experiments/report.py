@@ -43,7 +43,9 @@ Definitions:
   variant's time = the first wall time where its seed-mean curve reaches the target, linearly
   interpolated between logged points; ratio = that time / the baseline's total training
   wall time (the same curve's last point). "per seed": the range of the same ratio from each
-  seed's own curve, against the same target and baseline time.
+  seed's own curve, against the same target and baseline time. Wall times compare on one
+  card only: a variant whose runs were evaluated on other device kinds than the baseline's
+  (records merged from two machines) gets no ratio, and the table says "other card".
 - Pooled table (--pool_from_step=N): each variant's successes / episodes summed over its
   checkpoints from step N on that all its seeds evaluated, per suite and overall; the seed
   mean ± SE of the seeds' pooled rates; and the two-proportion z of the overall rate against
@@ -132,6 +134,12 @@ class RunData:
     samples_per_s: float | None           # mean over logged intervals
     visual_tokens: int | None             # tokens per sample - text tokens (from the logs)
     evals: dict[int, dict]                # step -> results.jsonl row
+
+    @property
+    def devices(self) -> frozenset[str]:
+        """Device kinds its evals ran on (sim_claims trains and evaluates on one machine)."""
+        return frozenset(e["timing"]["device_kind"] for e in self.evals.values()
+                         if "device_kind" in e.get("timing", {}))
 
 
 def _split_name(name: str) -> tuple[str, int]:
@@ -419,14 +427,20 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
             t = time_to_reach(np.asarray(wall), np.asarray(acc), target)
             return t, None if t is None or total <= 0 else t / total
 
+        base_cards = frozenset().union(*(r.devices for r in by_variant[baseline]))
         for v, a in accuracy.items():
             t, r = time_and_ratio(a["wall_s"], a["accuracy"])
             # each seed's own curve against the same target and baseline time: the spread
             per_seed = {seed: time_and_ratio(c["wall_s"], c["accuracy"])[1]
                         for seed, c in seed_curves[v].items()}
+            cards = frozenset().union(*(x.devices for x in by_variant[v]))
+            other = sorted(cards - base_cards) if cards and base_cards else []
+            if other:   # seconds on another card are not the baseline's seconds
+                r, per_seed = None, {}
             ratio["variants"][v] = {"time_s": t, "ratio": r,
                                     "meets_goal": None if r is None else bool(r <= goal_ratio),
-                                    "wall_s": a["wall_s"][-1], "ratio_per_seed": per_seed}
+                                    "wall_s": a["wall_s"][-1], "ratio_per_seed": per_seed,
+                                    "other_card": other}
     devices = sorted({e["timing"]["device_kind"] for r in runs.values()
                       for e in r.evals.values() if "timing" in e})
     evals = [e.get("eval") for r in runs.values() for e in r.evals.values() if e.get("eval")]
@@ -633,6 +647,8 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
             goal = "-" if x["meets_goal"] is None else ("met" if x["meets_goal"] else "missed")
             if x["time_s"] is None:
                 goal = "not reached"
+            elif x.get("other_card"):
+                goal = f"other card ({', '.join(x['other_card'])})"
             if v == r["baseline"]:
                 goal = "(baseline)"
             lines.append(f"| {v} | {_fmt(summary['training'][v]['samples_per_s'], '.1f')} | "

@@ -265,6 +265,26 @@ def test_report_merges_records_of_several_out_dirs(handmade, tmp_path_factory):
         report.load_records([str(root), str(root / "no_such_dir")])
 
 
+def test_report_gives_no_wall_time_ratio_across_cards(handmade):
+    root, rows = handmade
+    same = report.write_report(str(root), str(root / "same"), smooth_logs=1)
+    assert same["time_to_baseline"]["variants"]["oat"]["ratio"] is not None
+    assert same["time_to_baseline"]["variants"]["oat"]["other_card"] == []
+    for r in rows:   # oat's seed 1 ran on another machine, as records of two sessions do
+        if r["run"] == "oat-s1":
+            r["timing"] = {"device_kind": "card-b"}
+    _write_jsonl(str(root / "results.jsonl"), rows)
+    mixed = report.write_report(str(root), str(root / "mixed"), smooth_logs=1)
+    oat = mixed["time_to_baseline"]["variants"]["oat"]
+    assert oat["ratio"] is None and oat["meets_goal"] is None and oat["ratio_per_seed"] == {}
+    assert oat["other_card"] == ["card-b"]
+    assert oat["time_s"] == same["time_to_baseline"]["variants"]["oat"]["time_s"]
+    assert mixed["time_to_baseline"]["variants"]["patches"]["ratio"] == pytest.approx(1.0)
+    md = (root / "mixed" / "results.md").read_text()
+    assert "| other card (card-b) |" in md
+    assert mixed["devices"] == ["card-b", "hand-made"]
+
+
 def test_keep_record_copies_what_the_report_reads_and_nothing_big(handmade, tmp_path_factory):
     root, _ = handmade
     whole = report.write_report(str(root), str(root / "report"), smooth_logs=1)
