@@ -371,7 +371,8 @@ def test_cli_with_tiny_untrained_checkpoints(data, tmp_path):
     ds = write_data(tmp_path / "to_annotate")
     summary = annotate.main([f"--objects={paths['objects']}", f"--gripper={paths['gripper']}",
                              f"--data={ds}", "--grid=4", "--batch_size=8", "--progress=0"])
-    assert summary == {"files": TASKS, "demos": TASKS * DEMOS, "frames": TASKS * DEMOS * LENGTH}
+    assert summary == {"files": TASKS, "demos": TASKS * DEMOS, "frames": TASKS * DEMOS * LENGTH,
+                       "skipped": 0}
     with hdf5.TaskFile(os.path.join(ds, "task_1.hdf5")) as task:
         got_m, got_k = task.read(2, hdf5.OBJECT_MASKS), task.read(2, hdf5.GRIPPER_KP)
     m, k = jax.device_get(ann(jnp.asarray(colour(np.stack([scene(1, 2, t)[0]
