@@ -63,7 +63,7 @@ import os
 import shlex
 import shutil
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -135,11 +135,13 @@ class RunData:
     visual_tokens: int | None             # tokens per sample - text tokens (from the logs)
     evals: dict[int, dict]                # step -> results.jsonl row
 
-    @property
-    def devices(self) -> frozenset[str]:
-        """Device kinds its evals ran on (sim_claims trains and evaluates on one machine)."""
-        return frozenset(e["timing"]["device_kind"] for e in self.evals.values()
-                         if "device_kind" in e.get("timing", {}))
+
+
+def devices_of(runs: Iterable[RunData]) -> frozenset[str]:
+    """Device kinds the runs' evals ran on (sim_claims trains and evaluates a run on one
+    machine)."""
+    return frozenset(e["timing"]["device_kind"] for r in runs for e in r.evals.values()
+                     if "device_kind" in e.get("timing", {}))
 
 
 def _split_name(name: str) -> tuple[str, int]:
@@ -227,9 +229,7 @@ def keep_record(results_dir: str, dest: str) -> list[str]:
     """Copies the small part of a record that this report reads (plus the driver's log and
     status) to `dest`, e.g. docs/results/records/NAME: a GPU machine's record outlives the
     machine and the checkout that way. All or nothing (`fileio.atomic_dir`). Returns the
-    copied paths, relative to `dest`."""
-    if os.path.exists(dest) and os.listdir(dest):
-        raise FileExistsError(f"--keep {dest} is not empty; choose a new name")
+    copied paths, relative to `dest`. A non-empty `dest` is refused."""
     runs_dir = os.path.join(results_dir, "runs")
     names = sorted(os.listdir(runs_dir)) if os.path.isdir(runs_dir) else []
     wanted = [rel for rel in list(RECORD_FILES) + [os.path.join("runs", n, f) for n in names
@@ -427,13 +427,13 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
             t = time_to_reach(np.asarray(wall), np.asarray(acc), target)
             return t, None if t is None or total <= 0 else t / total
 
-        base_cards = frozenset().union(*(r.devices for r in by_variant[baseline]))
+        base_cards = devices_of(by_variant[baseline])
         for v, a in accuracy.items():
             t, r = time_and_ratio(a["wall_s"], a["accuracy"])
             # each seed's own curve against the same target and baseline time: the spread
             per_seed = {seed: time_and_ratio(c["wall_s"], c["accuracy"])[1]
                         for seed, c in seed_curves[v].items()}
-            cards = frozenset().union(*(x.devices for x in by_variant[v]))
+            cards = devices_of(by_variant[v])
             other = sorted(cards - base_cards) if cards and base_cards else []
             if other:   # seconds on another card are not the baseline's seconds
                 r, per_seed = None, {}
@@ -441,8 +441,7 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
                                     "meets_goal": None if r is None else bool(r <= goal_ratio),
                                     "wall_s": a["wall_s"][-1], "ratio_per_seed": per_seed,
                                     "other_card": other}
-    devices = sorted({e["timing"]["device_kind"] for r in runs.values()
-                      for e in r.evals.values() if "timing" in e})
+    devices = sorted(devices_of(runs.values()))
     evals = [e.get("eval") for r in runs.values() for e in r.evals.values() if e.get("eval")]
     pooled = None if pool_from_step is None else \
         pooled_summary(by_variant, suites, pool_from_step, pool_against)
