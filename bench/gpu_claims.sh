@@ -45,7 +45,7 @@
 #
 #   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000 VARIANTS=oat,patches SEEDS=0] \
 #   [DATA_DIR=data/sim20 DEMOS=20 SUITES=spatial,object,goal,long EPISODES=5 WARMUP=] \
-#   [RUNS=runs] \
+#   [RUNS=runs] [ANNOTATE_S=200 LEARNED_S=420 (those stages' caps) CALL_S=] \
 #     bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
 set -u
 source "$(dirname "$0")/gpu_stage.sh"
@@ -70,11 +70,13 @@ EVAL="--steps=$STEPS --eval_every=$EVERY --episodes_per_task=$EPISODES \
 # sim_256 init compiled for 3 min 43 s with XLA's inlined hash; the kernel is now automatic.
 stage init 200 python bench/init_compile.py --config=configs/sim_small.py \
   --lowerings=kernel,default --out="$OUT/init.jsonl"
-stage claims $((CLAIMS_S + 15)) python experiments/sim_claims.py --config="$CONFIG" \
-  --variants="$VARIANTS" --seeds="$SEEDS" $EVAL --out="$RUNS/claims_$NAME" --time_budget_s="$CLAIMS_S" \
-  --allow_partial --train_first $WARM \
-  --set "data.paths=$DATA" --set data.generate.demos_per_task=$DEMOS \
-  --set data.generate.batch_size=400 --set data.generate.videos=False
+CLAIMS="experiments/sim_claims.py --config=$CONFIG --variants=$VARIANTS --seeds=$SEEDS $EVAL
+  --out=$RUNS/claims_$NAME $WARM --set data.paths=$DATA --set data.generate.demos_per_task=$DEMOS
+  --set data.generate.batch_size=400 --set data.generate.videos=False"
+# data: only the shared dataset (claims makes it too), for a call of helper stages alone
+stage data 240 python $CLAIMS --dataset_only
+stage claims $((CLAIMS_S + 15)) python $CLAIMS --time_budget_s="$CLAIMS_S" --allow_partial \
+  --train_first
 H="--config.data.paths=$DATA --config.data.generate.enabled=False --config.train.steps=$HSTEPS \
   --config.train.warmup=$HWARM --config.train.log_every=100 --config.train.ckpt_every=$HSTEPS \
   --config.train.tqdm=False"
@@ -90,12 +92,16 @@ stage annot 60 python -m oat_jax.annotator_eval --objects="$RUNS/objects_$NAME" 
 # grid), evaluated with both helpers inside the control loop. Its own --out, so the oracle
 # experiment's record stays as it is. Resumable: the copy is made once (whole or not at
 # all) and a stage cut by its cap continues with the files not yet annotated in full.
-ANN=${DATA_DIR}_$NAME
-stage annotate 200 bash -c "{ [ -d $ANN ] || { rm -rf $ANN.tmp && cp -r $DATA_DIR $ANN.tmp \
+# CALL_S (the call's limit): annotate's cap shrinks to what is left of it (it resumes)
+ANN=${DATA_DIR}_$NAME; ANNOTATE_S=${ANNOTATE_S:-200}
+[ -n "${CALL_S:-}" ] && ANNOTATE_S=$(( CALL_S - SECONDS - 30 < ANNOTATE_S ?
+  CALL_S - SECONDS - 30 : ANNOTATE_S ))
+stage annotate "$ANNOTATE_S" bash -c "{ [ -d $ANN ] || { rm -rf $ANN.tmp && cp -r $DATA_DIR $ANN.tmp \
   && mv $ANN.tmp $ANN; }; } && python -m oat_jax.annotate --objects=$RUNS/objects_$NAME \
   --gripper=$RUNS/gripper --data=$ANN --grid=$GRID --batch_size=256 --resume"
-stage learned 420 python experiments/sim_claims.py --config="$CONFIG" --variants=oat --seeds=0 $EVAL \
-  --out="$RUNS/claims_${NAME}_learned" --time_budget_s=400 $WARM \
+LEARNED_S=${LEARNED_S:-420}
+stage learned "$LEARNED_S" python experiments/sim_claims.py --config="$CONFIG" --variants=oat \
+  --seeds=0 $EVAL --out="$RUNS/claims_${NAME}_learned" --time_budget_s=$((LEARNED_S - 20)) $WARM \
   --set "data.paths=('$ANN',)" --set data.masks=dataset \
   --set data.keypoints=dataset --set data.generate.enabled=False \
   --annotator_objects="$RUNS/objects_$NAME" --annotator_gripper=$RUNS/gripper

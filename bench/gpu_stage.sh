@@ -11,6 +11,8 @@ python -c "import jax, flax; print('jax', jax.__version__, 'flax', flax.__versio
 stage() {  # name cap cmd...
   local name=$1 cap=$2; shift 2
   if [ -n "${STAGES:-}" ] && [[ " $STAGES " != *" $name "* ]]; then return; fi
+  # timeout 0 would mean no cap: a stage with no time left is skipped
+  if [ "$cap" -lt 1 ]; then echo "stage $name skipped (cap ${cap}s)" | tee -a "$LOG"; return; fi
   local t0=$SECONDS
   echo "== $name (cap ${cap}s)" >> "$OUT/stages.log"
   timeout -k 10 "$cap" "$@" >> "$OUT/stages.log" 2>&1

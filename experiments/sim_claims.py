@@ -831,6 +831,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    help="at the end, copy --out without checkpoints, tb/ and the XLA cache "
                         "here (e.g. $OUT/claims on the GPU machine)")
     p.add_argument("--dry_run", action="store_true", help="print the plan and the commands")
+    p.add_argument("--dataset_only", action="store_true",
+                   help="generate (or complete) the shared dataset, then stop: a GPU call "
+                        "can make it for other stages (helpers) before any run")
     p.add_argument("--worker", choices=("dataset", "eval"), help=argparse.SUPPRESS)
     p.add_argument("--job", help=argparse.SUPPRESS)
     return p.parse_args(argv)
@@ -864,6 +867,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     os.makedirs(exp.out, exist_ok=True)
     record_call(exp, argv)
     driver = Driver(exp, budget, args.allow_partial, args.prune_checkpoints, args.train_first)
+    if args.dataset_only:
+        ready = driver.dataset()
+        driver.say(f"dataset {'ready' if ready else 'NOT ready'}: {exp.data_path}")
+        return {"dataset": exp.data_path, "ready": ready}
     done = driver.done_evals()
     for run in exp.runs:
         driver.say(f"{run.name}: trained to {max(saved_steps(exp.workdir(run)), default=0)}/"

@@ -379,6 +379,28 @@ def test_driver_validates_before_running(tmp_path, capsys):
             sim_claims.main(base + bad + ["--dry_run"])
 
 
+def test_dataset_only_makes_the_dataset_and_trains_nothing(tmp_path):
+    base = ["--config=configs/tiny.py", "--variants=oat", "--seeds=0", "--steps=4",
+            "--eval_every=2", "--tasks=spatial/0", "--dataset_only"]
+    data = tl.write_dataset(str(tmp_path / "data"))
+    out = tmp_path / "x"
+    status = sim_claims.main(base + [f"--out={out}", "--set", f"data.paths=('{data}',)",
+                                     "--set", "data.generate.enabled=False"])
+    assert status == {"dataset": data, "ready": True}
+    assert not (out / "runs").exists() and not (out / "log.jsonl").exists()
+    # a generating config over budget generates nothing and says so
+    gen = tmp_path / "gen"
+    status = sim_claims.main(base + [f"--out={tmp_path / 'y'}", "--time_budget_s=1",
+                                     "--set", f"data.paths=('{gen}',)"])
+    assert status == {"dataset": str(gen), "ready": False} and not gen.exists()
+    skips = [r for r in report.read_jsonl(str(tmp_path / "y" / "log.jsonl"))
+             if r.get("event") == "skip"]
+    assert len(skips) == 1 and "generation" in json.dumps(skips[0])
+    with pytest.raises(SystemExit, match="no task files"):
+        sim_claims.main(base + [f"--out={tmp_path / 'z'}", "--set", f"data.paths=('{gen}',)",
+                                "--set", "data.generate.enabled=False"])
+
+
 def test_train_first_orders_every_training_before_any_eval(tmp_path):
     """The phases only: each run's train and eval are recorded, not run."""
     base = ["--config=configs/tiny.py", "--variants=patches,oat", "--seeds=0", "--steps=4",
