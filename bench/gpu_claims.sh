@@ -35,13 +35,16 @@
 # STAGES=claims ... 560` (~400 s with the dataset) fits beside the helper stages below.
 # Next (never run on a GPU; every stage ran end to end on CPU in session 37 with RUNS=
 # runs/dry DATA_DIR=data/dry DEMOS=1 SUITES=spatial EPISODES=1 STEPS=4 EVERY=4 WARMUP=1
-# VARIANTS=oat and HELPER_STEPS 4, docs/results.md): the slots15 call above, then on the same warm machine (they need its
-# dataset) `STAGES="objects gripper heldout annot" bash bench/gpu_claims.sh` (caps 390 s),
-# `STAGES=annotate ...` (cap 200 s; rerun it if it is cut: it resumes) and `EVERY=6000
-# STAGES=learned ...` (cap 420 s): the full pipeline, oat on the helpers' outputs. If time
-# is left: `python bench/train_throughput.py --sizes=sim_256 --tokenizers=oat,objects,single,
-# oat_attnpool --modes=full --batches=64` (~2 min) asks whether session 37's slow single and
-# objects_only runs were the variants (odd sequence lengths) or the machine.
+# VARIANTS=oat and HELPER_STEPS 4, docs/results.md), the full pipeline, oat on the helpers'
+# outputs: `CALL_S=585 STAGES="data objects gripper heldout annot annotate" bash
+# bench/gpu_claims.sh` (data: the dataset alone, ~106 s on the H200; helper caps 390 s;
+# annotate gets what is left of the call and resumes when rerun), then on the same warm
+# machine `EVERY=6000 STAGES="annotate learned" bash bench/gpu_claims.sh` (learned cap 420
+# s). Then, if time is left, slots15 (`EVERY=6000 VARIANTS=slots15 STAGES=claims ... 450`:
+# its training ~300 s, eval ~80 s) and `python bench/train_throughput.py --sizes=sim_256
+# --tokenizers=oat,objects,single,oat_attnpool --modes=full --batches=64` (~2 min), which asks
+# whether session 37's slow single and objects_only runs were the variants (odd sequence
+# lengths) or the machine.
 #
 #   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000 VARIANTS=oat,patches SEEDS=0] \
 #   [DATA_DIR=data/sim20 DEMOS=20 SUITES=spatial,object,goal,long EPISODES=5 WARMUP=] \
@@ -92,14 +95,18 @@ stage annot 60 python -m oat_jax.annotator_eval --objects="$RUNS/objects_$NAME" 
 # grid), evaluated with both helpers inside the control loop. Its own --out, so the oracle
 # experiment's record stays as it is. Resumable: the copy is made once (whole or not at
 # all) and a stage cut by its cap continues with the files not yet annotated in full.
-# CALL_S (the call's limit): annotate's cap shrinks to what is left of it (it resumes)
-ANN=${DATA_DIR}_$NAME; ANNOTATE_S=${ANNOTATE_S:-200}
-[ -n "${CALL_S:-}" ] && ANNOTATE_S=$(( CALL_S - SECONDS - 30 < ANNOTATE_S ?
-  CALL_S - SECONDS - 30 : ANNOTATE_S ))
-stage annotate "$ANNOTATE_S" bash -c "{ [ -d $ANN ] || { rm -rf $ANN.tmp && cp -r $DATA_DIR $ANN.tmp \
+# CALL_S (the call's limit): the caps of annotate and learned shrink to what is left of it
+# (less 30 s for the tarball); both resume when rerun
+left() {  # cap
+  local c=$1 rest=$(( ${CALL_S:-0} - SECONDS - 30 ))
+  [ -n "${CALL_S:-}" ] && [ "$rest" -lt "$c" ] && c=$rest
+  echo "$c"
+}
+ANN=${DATA_DIR}_$NAME
+stage annotate "$(left "${ANNOTATE_S:-200}")" bash -c "{ [ -d $ANN ] || { rm -rf $ANN.tmp && cp -r $DATA_DIR $ANN.tmp \
   && mv $ANN.tmp $ANN; }; } && python -m oat_jax.annotate --objects=$RUNS/objects_$NAME \
   --gripper=$RUNS/gripper --data=$ANN --grid=$GRID --batch_size=256 --resume"
-LEARNED_S=${LEARNED_S:-420}
+LEARNED_S=$(left "${LEARNED_S:-420}")
 stage learned "$LEARNED_S" python experiments/sim_claims.py --config="$CONFIG" --variants=oat \
   --seeds=0 $EVAL --out="$RUNS/claims_${NAME}_learned" --time_budget_s=$((LEARNED_S - 20)) $WARM \
   --set "data.paths=('$ANN',)" --set data.masks=dataset \
