@@ -36,10 +36,10 @@
 # Next (never run on a GPU; every stage ran end to end on CPU in session 37 with RUNS=
 # runs/dry DATA_DIR=data/dry DEMOS=1 SUITES=spatial EPISODES=1 STEPS=4 EVERY=4 WARMUP=1
 # VARIANTS=oat and HELPER_STEPS 4, docs/results.md), the full pipeline, oat on the helpers'
-# outputs: `CALL_S=585 STAGES="data objects gripper heldout annot annotate" bash
-# bench/gpu_claims.sh` (data: the dataset alone, ~106 s on the H200; helper caps 390 s;
-# annotate gets what is left of the call and resumes when rerun), then on the same warm
-# machine `EVERY=6000 STAGES="annotate learned" bash bench/gpu_claims.sh` (learned cap 420
+# outputs: `CALL_S=585 STAGES="data objects gripper annotate" bash bench/gpu_claims.sh`
+# (data: the dataset alone, ~106 s on the H200; helper caps 270 s; annotate gets what is
+# left of the call and resumes when rerun), then on the same warm machine `CALL_S=585
+# EVERY=6000 STAGES="annotate learned heldout annot" bash bench/gpu_claims.sh` (learned cap 420
 # s). Then, if time is left, slots15 (`EVERY=6000 VARIANTS=slots15 STAGES=claims ... 450`:
 # its training ~300 s, eval ~80 s) and `python bench/train_throughput.py --sizes=sim_256
 # --tokenizers=oat,objects,single,oat_attnpool --modes=full --batches=64` (~2 min), which asks
@@ -80,38 +80,40 @@ CLAIMS="experiments/sim_claims.py --config=$CONFIG --variants=$VARIANTS --seeds=
 stage data 240 python $CLAIMS --dataset_only
 stage claims $((CLAIMS_S + 15)) python $CLAIMS --time_budget_s="$CLAIMS_S" --allow_partial \
   --train_first
-H="--config.data.paths=$DATA --config.data.generate.enabled=False --config.train.steps=$HSTEPS \
-  --config.train.warmup=$HWARM --config.train.log_every=100 --config.train.ckpt_every=$HSTEPS \
-  --config.train.tqdm=False"
-stage objects 150 python train.py --config="$OBJECTS" --workdir="$RUNS/objects_$NAME" $H
-stage gripper 120 python train.py --config=configs/gripper_sim.py --workdir=$RUNS/gripper $H
-stage heldout 60 python -m oat_jax.sim.generate --suites=$SUITES \
-  --demos_per_task=1 --resolution=128 --out=$HELDOUT --seed=7 --batch_size=400 --videos=0
-stage annot 60 python -m oat_jax.annotator_eval --objects="$RUNS/objects_$NAME" \
-  --gripper=$RUNS/gripper --data=$HELDOUT --out="$RUNS/annotator_eval_$NAME" \
-  --episodes_per_task=1
-# The paper's full pipeline: oat on the helpers' masks and keypoints instead of the
-# simulator's labels (a copy of the dataset annotated by oat_jax.annotate on the VLA's
-# grid), evaluated with both helpers inside the control loop. Its own --out, so the oracle
-# experiment's record stays as it is. Resumable: the copy is made once (whole or not at
-# all) and a stage cut by its cap continues with the files not yet annotated in full.
-# CALL_S (the call's limit): the caps of annotate and learned shrink to what is left of it
-# (less 30 s for the tarball); both resume when rerun
+# CALL_S (the call's limit): the caps of the stages after the helpers' trainings shrink to
+# what is left of it (less 30 s for the tarball); annotate and learned resume when rerun
 left() {  # cap
   local c=$1 rest=$(( ${CALL_S:-0} - SECONDS - 30 ))
   [ -n "${CALL_S:-}" ] && [ "$rest" -lt "$c" ] && c=$rest
   echo "$c"
 }
+H="--config.data.paths=$DATA --config.data.generate.enabled=False --config.train.steps=$HSTEPS \
+  --config.train.warmup=$HWARM --config.train.log_every=100 --config.train.ckpt_every=$HSTEPS \
+  --config.train.tqdm=False"
+stage objects 150 python train.py --config="$OBJECTS" --workdir="$RUNS/objects_$NAME" $H
+stage gripper 120 python train.py --config=configs/gripper_sim.py --workdir=$RUNS/gripper $H
+# The paper's full pipeline: oat on the helpers' masks and keypoints instead of the
+# simulator's labels (a copy of the dataset annotated by oat_jax.annotate on the VLA's
+# grid), evaluated with both helpers inside the control loop. Its own --out, so the oracle
+# experiment's record stays as it is. Resumable: the copy is made once (whole or not at
+# all) and a stage cut by its cap continues with the files not yet annotated in full.
 ANN=${DATA_DIR}_$NAME
-stage annotate "$(left "${ANNOTATE_S:-200}")" bash -c "{ [ -d $ANN ] || { rm -rf $ANN.tmp && cp -r $DATA_DIR $ANN.tmp \
-  && mv $ANN.tmp $ANN; }; } && python -m oat_jax.annotate --objects=$RUNS/objects_$NAME \
-  --gripper=$RUNS/gripper --data=$ANN --grid=$GRID --batch_size=256 --resume"
+stage annotate "$(left "${ANNOTATE_S:-200}")" bash -c "{ [ -d $ANN ] || { rm -rf $ANN.tmp \
+  && cp -r $DATA_DIR $ANN.tmp && mv $ANN.tmp $ANN; }; } && python -m oat_jax.annotate \
+  --objects=$RUNS/objects_$NAME --gripper=$RUNS/gripper --data=$ANN --grid=$GRID \
+  --batch_size=256 --resume"
 LEARNED_S=$(left "${LEARNED_S:-420}")
 stage learned "$LEARNED_S" python experiments/sim_claims.py --config="$CONFIG" --variants=oat \
   --seeds=0 $EVAL --out="$RUNS/claims_${NAME}_learned" --time_budget_s=$((LEARNED_S - 20)) $WARM \
   --set "data.paths=('$ANN',)" --set data.masks=dataset \
   --set data.keypoints=dataset --set data.generate.enabled=False \
   --annotator_objects="$RUNS/objects_$NAME" --annotator_gripper=$RUNS/gripper
+# The helpers scored on held-out episodes (after the pipeline: a short call keeps that first)
+stage heldout "$(left 60)" python -m oat_jax.sim.generate --suites=$SUITES \
+  --demos_per_task=1 --resolution=128 --out=$HELDOUT --seed=7 --batch_size=400 --videos=0
+stage annot "$(left 60)" python -m oat_jax.annotator_eval --objects="$RUNS/objects_$NAME" \
+  --gripper=$RUNS/gripper --data=$HELDOUT --out="$RUNS/annotator_eval_$NAME" \
+  --episodes_per_task=1
 tar czf "$OUT/claims.tgz" --exclude=checkpoints --exclude=tb --exclude=xla_cache \
   $RUNS/claims_* $RUNS/annotator_eval_* $RUNS/objects_*/metrics.jsonl \
   $RUNS/gripper/metrics.jsonl $DATA_DIR/dataset_info.json 2>/dev/null
