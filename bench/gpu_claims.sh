@@ -88,8 +88,9 @@ left() {  # cap
   echo "$c"
 }
 H="--config.data.paths=$DATA --config.data.generate.enabled=False --config.train.steps=$HSTEPS \
-  --config.train.warmup=$HWARM --config.train.log_every=100 --config.train.ckpt_every=$HSTEPS \
-  --config.train.tqdm=False"
+  --config.train.warmup=$HWARM --config.train.log_every=100 --config.train.tqdm=False \
+  --config.train.ckpt_every=$(( HSTEPS < 500 ? HSTEPS : 500 ))"
+# ckpt_every 500: a helper cut by its cap keeps its latest checkpoint (rerun resumes)
 stage objects 150 python train.py --config="$OBJECTS" --workdir="$RUNS/objects_$NAME" $H
 stage gripper 120 python train.py --config=configs/gripper_sim.py --workdir=$RUNS/gripper $H
 # The paper's full pipeline: oat on the helpers' masks and keypoints instead of the
