@@ -33,22 +33,25 @@
 # `... 550`, `... 575` (dataset 106 s; trainings 208-380 s, evals 55-84 s each), grid5 in a
 # fourth call with its own --out; 1,725 s. slots15 is left: `EVERY=6000 VARIANTS=slots15
 # STAGES=claims ... 560` (~400 s with the dataset) fits beside the helper stages below.
-# Next (never run on a GPU; every stage ran end to end on CPU in session 37 with RUNS=
-# runs/dry DATA_DIR=data/dry DEMOS=1 SUITES=spatial EPISODES=1 STEPS=4 EVERY=4 WARMUP=1
-# VARIANTS=oat and HELPER_STEPS 4, docs/results.md), the full pipeline, oat on the helpers'
-# outputs: `CALL_S=585 STAGES="data objects gripper annotate" bash bench/gpu_claims.sh`
-# (data: the dataset alone, ~106 s on the H200; helper caps 270 s; annotate gets what is
-# left of the call and resumes when rerun), then on the same warm machine `CALL_S=585
-# EVERY=6000 STAGES="annotate learned heldout annot" bash bench/gpu_claims.sh` (learned cap 420
-# s). Then, if time is left, slots15 (`EVERY=6000 VARIANTS=slots15 STAGES=claims ... 450`:
-# its training ~300 s, eval ~80 s) and `python bench/train_throughput.py --sizes=sim_256
-# --tokenizers=oat,objects,single,oat_attnpool --modes=full --batches=64` (~2 min), which asks
-# whether session 37's slow single and objects_only runs were the variants (odd sequence
-# lengths) or the machine.
+# Session 39 (one H100) ran the pipeline, oat on the helpers' outputs: `CALL_S=500
+# STAGES="data objects gripper annotate" bash bench/gpu_claims.sh` (304 s: data 66 s,
+# objects 53 s at 97 steps/s, gripper 1500 steps at 23.5 steps/s in 120 s, killed by its
+# then-120 s cap while exiting after its last checkpoint, annotate 61,223 frames in 59 s),
+# then `CALL_S=540 EVERY=6000 STAGES="learned heldout annot"` (472 s: heldout 52 s, annot
+# 22 s). learned trained oat to step 6000 at 1,486 samples/s (the oracle-label run: 2,418
+# on an H100 in session 36) in 379 s of its 400 s budget, which left nothing for the eval.
+# Next, on a fresh machine (~1,100 s with its ~160 s start): `STAGES="data objects gripper
+# annotate heldout annot" bash bench/gpu_claims.sh` (~380 s), then on the warm machine
+# `EVERY=6000 STAGES=learned bash bench/gpu_claims.sh` (learned's cap 540 s: ~60 s start
+# and compile, ~280 s training, ~100 s eval). Then, if time is left, slots15 (`EVERY=6000
+# VARIANTS=slots15 STAGES=claims ... 450`: its training ~300 s, eval ~80 s) and `python
+# bench/train_throughput.py --sizes=sim_256 --tokenizers=oat,objects,single,oat_attnpool
+# --modes=full --batches=64` (~2 min), which asks whether session 37's slow single and
+# objects_only runs were the variants (odd sequence lengths) or the machine.
 #
 #   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000 VARIANTS=oat,patches SEEDS=0] \
 #   [DATA_DIR=data/sim20 DEMOS=20 SUITES=spatial,object,goal,long EPISODES=5 WARMUP=] \
-#   [RUNS=runs] [ANNOTATE_S=200 LEARNED_S=420 (those stages' caps) CALL_S=] \
+#   [RUNS=runs] [ANNOTATE_S=200 LEARNED_S=540 (those stages' caps) CALL_S=] \
 #     bash bench/gpu_claims.sh [CLAIMS_S] [HELPER_STEPS]
 set -u
 source "$(dirname "$0")/gpu_stage.sh"
@@ -92,7 +95,7 @@ H="--config.data.paths=$DATA --config.data.generate.enabled=False --config.train
   --config.train.ckpt_every=$(( HSTEPS < 500 ? HSTEPS : 500 ))"
 # ckpt_every 500: a helper cut by its cap keeps its latest checkpoint (rerun resumes)
 stage objects 150 python train.py --config="$OBJECTS" --workdir="$RUNS/objects_$NAME" $H
-stage gripper 120 python train.py --config=configs/gripper_sim.py --workdir=$RUNS/gripper $H
+stage gripper 150 python train.py --config=configs/gripper_sim.py --workdir=$RUNS/gripper $H
 # The paper's full pipeline: oat on the helpers' masks and keypoints instead of the
 # simulator's labels (a copy of the dataset annotated by oat_jax.annotate on the VLA's
 # grid), evaluated with both helpers inside the control loop. Its own --out, so the oracle
@@ -103,7 +106,7 @@ stage annotate "$(left "${ANNOTATE_S:-200}")" bash -c "{ [ -d $ANN ] || { rm -rf
   && cp -r $DATA_DIR $ANN.tmp && mv $ANN.tmp $ANN; }; } && python -m oat_jax.annotate \
   --objects=$RUNS/objects_$NAME --gripper=$RUNS/gripper --data=$ANN --grid=$GRID \
   --batch_size=256 --resume"
-LEARNED_S=$(left "${LEARNED_S:-420}")
+LEARNED_S=$(left "${LEARNED_S:-540}")
 stage learned "$LEARNED_S" python experiments/sim_claims.py --config="$CONFIG" --variants=oat \
   --seeds=0 $EVAL --out="$RUNS/claims_${NAME}_learned" --time_budget_s=$((LEARNED_S - 20)) $WARM \
   --set "data.paths=('$ANN',)" --set data.masks=dataset \
