@@ -60,7 +60,7 @@ def base() -> ml_collections.ConfigDict:
     d.image_aug = False                # OpenVLA's random crop (eval then center-crops)
     d.crop_scale = 0.9
     d.crop_shared_offset = True        # dlimp's equal x/y crop offsets (OpenVLA's quirk)
-    d.device_transforms = False        # the crop's pixels and the oracle masks in the train
+    d.device_transforms = False        # the crop (image, stored masks), the oracle masks in the
                                        # step (data/device_transforms.py): a cheaper loader
     d.masks = "oracle"                 # 'dataset' | 'oracle' | 'none'
     d.keypoints = "oracle"             # 'dataset' | 'oracle' | 'none'

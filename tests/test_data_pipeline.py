@@ -211,8 +211,9 @@ def test_device_transforms_give_the_host_paths_batch(dataset, size, aug):
 
 
 def test_device_crop_with_annotated_masks_and_keypoints(tmp_path):
-    """masks / keypoints 'dataset' (an annotator's): the host still crops the soft masks and
-    moves the keypoint; only the image's crop is left to the step. Same batch."""
+    """masks / keypoints 'dataset' (an annotator's): the host moves the keypoint and sends
+    the stored masks uncropped; the step crops them with the image's tables. Same batch (the
+    masks to float32 rounding: XLA's patch means sum in another order than numpy's)."""
     import dataclasses
     import jax
     from oat_jax.data import device_transforms as DT
@@ -237,11 +238,18 @@ def test_device_crop_with_annotated_masks_and_keypoints(tmp_path):
     (want,), _ = _batches(loaders[0], files, 1, global_batch=8)
     (raw,), _ = _batches(loaders[1], files, 1, global_batch=8)
     assert "crop_y" in raw and "slot_map" not in raw
-    np.testing.assert_array_equal(raw["object_masks"], want["object_masks"])   # host-cropped
+    frames = [tuple(int(v) for v in fr) for fr in raw["frame"]]
+    stored = np.stack([np.asarray(files[fi].read(di, hdf5.OBJECT_MASKS, t), np.float32)
+                       for fi, di, t in frames])
+    np.testing.assert_array_equal(raw["object_masks"], stored)   # uncropped
+    assert np.abs(stored - want["object_masks"]).max() > 0.01   # the host's crop moved them
     got = jax.jit(lambda b: DT.finish(b, n_slots=7, grid_hw=spec.grid))(raw)
     assert sorted(got) == sorted(want)
     for k in want:
-        np.testing.assert_array_equal(np.asarray(got[k]), want[k], err_msg=k)
+        if k == "object_masks":
+            np.testing.assert_allclose(np.asarray(got[k]), want[k], rtol=0, atol=2e-7)
+        else:
+            np.testing.assert_array_equal(np.asarray(got[k]), want[k], err_msg=k)
 
 
 def test_order_is_seeded_split_over_processes_and_resumable(dataset):

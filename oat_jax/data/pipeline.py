@@ -48,9 +48,10 @@ class PipelineSpec:
     image_aug: OpenVLA's random crop (`crop_scale` area, ratio 1); `crop_shared_offset`
       keeps dlimp's equal height/width offsets (transforms docstring).
     max_len: token row length L.
-    device_transforms: leave the bilinear crop and the oracle masks to the train step
-      (`device_transforms.finish`): samples then carry the uncropped image with `crop_y`,
-      `crop_x`, `crop_w` and a `slot_map` instead of `object_masks` (FrameLoader).
+    device_transforms: leave the bilinear crop (of the image and of stored masks) and the
+      oracle masks to the train step (`device_transforms.finish`): samples then carry the
+      uncropped image with `crop_y`, `crop_x`, `crop_w`, and a `slot_map` instead of
+      oracle `object_masks` or the uncropped stored ones (FrameLoader).
     (Real LIBERO files store images upside down: open them with `flip_vertical=True`.)
     """
 
@@ -245,7 +246,8 @@ class FrameLoader(grain.transforms.RandomMap):
                     sample["object_masks"] = T.oracle_masks(seg, spec.n_slots, spec.grid)
             else:
                 masks = np.asarray(f.read(di, hdf5.OBJECT_MASKS, t), np.float32)
-                if box != T.FULL_BOX:
+                host_crop = not (spec.device_transforms and spec.image_aug)   # else: the step's
+                if host_crop and box != T.FULL_BOX:
                     masks = T.crop_masks(masks, box, spec.grid, out_hw)
                 sample["object_masks"] = masks
 

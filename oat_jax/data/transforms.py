@@ -249,6 +249,15 @@ def crop_masks(masks, box: Box, grid_hw: Sequence[int], image_hw: Sequence[int],
     back over each output patch, so masks and image see exactly the same crop.
     Returns float32 `(..., N, Hp*Wp)`.
     """
+    h, w = int(image_hw[0]), int(image_hw[1])
+    return resample_masks(masks, grid_hw, image_hw,
+                          lambda pixels: crop_and_resize(pixels, box, (h, w), xp=xp), xp=xp)
+
+
+def resample_masks(masks, grid_hw: Sequence[int], image_hw: Sequence[int], crop, xp=np):
+    """`crop_masks` with the pixel-map crop given as `crop`: `(..., H, W, N)` float32 ->
+    the same shape (a box's `crop_and_resize`, or the train step's per-row taps,
+    `device_transforms.finish`)."""
     *lead, n, _ = masks.shape
     hp, wp = int(grid_hw[0]), int(grid_hw[1])
     h, w = int(image_hw[0]), int(image_hw[1])
@@ -256,7 +265,7 @@ def crop_masks(masks, box: Box, grid_hw: Sequence[int], image_hw: Sequence[int],
         raise ValueError(f"image {h}x{w} does not divide into the {hp}x{wp} patch grid")
     grid = xp.moveaxis(xp.asarray(masks).astype(xp.float32).reshape(*lead, n, hp, wp), -3, -1)
     pixels = xp.repeat(xp.repeat(grid, h // hp, axis=-3), w // wp, axis=-2)   # (..., H, W, N)
-    cropped = crop_and_resize(pixels, box, (h, w), xp=xp)
+    cropped = crop(pixels)
     out = cropped.reshape(*lead, hp, h // hp, wp, w // wp, n).mean(axis=(-4, -2))
     out = xp.moveaxis(out.reshape(*lead, hp * wp, n), -1, -2)
     total = out.sum(-2, keepdims=True)
