@@ -218,15 +218,7 @@ def test_device_crop_with_annotated_masks_and_keypoints(tmp_path):
     import jax
     from oat_jax.data import device_transforms as DT
     root = tl.write_dataset(str(tmp_path / "data"), n_tasks=1)
-    files = pipeline.open_task_files(root)
-    r = np.random.default_rng(6)
-    for f in files:
-        masks = [r.dirichlet(np.ones(7), size=(int(n), 64)).transpose(0, 2, 1).astype(np.float16)
-                 for n in f.lengths]
-        kps = [np.concatenate([r.uniform(4, 60, (int(n), 2)), np.ones((int(n), 1))], 1).astype(
-            np.float32) for n in f.lengths]
-        hdf5.append_annotations(f.path, hdf5.OBJECT_MASKS, masks)
-        hdf5.append_annotations(f.path, hdf5.GRIPPER_KP, kps)
+    tl.annotate_randomly(root)
     files = pipeline.open_task_files(root)
     tok = text_lib.Tokenizer.train_local(pipeline.instructions(files))
     stats = stats_lib.compute_stats(files)

@@ -284,14 +284,19 @@ def test_an_input_bound_run_says_so(tmp_path, caplog, monkeypatch):
     assert "data.num_workers=0, read_threads=1" in caplog.text
 
 
-def test_device_transforms_train_the_same_steps(tmp_path):
-    """The crop and the oracle masks in the train step (data.device_transforms) give the
-    host path's losses and accuracies, step for step (same draws, same batches)."""
+@pytest.mark.parametrize("masks", ["oracle", "dataset"])
+def test_device_transforms_train_the_same_steps(tmp_path, masks):
+    """The crop and the oracle masks in the train step (data.device_transforms), or the crop
+    of an annotator's stored masks, give the host path's losses and accuracies, step for
+    step (same draws, same batches)."""
     data = tl.write_dataset(str(tmp_path / "data"), n_tasks=1)
+    if masks == "dataset":
+        tl.annotate_randomly(data)
     rows = {}
     for on in (False, True):
         config = tl.tiny_config(data, steps=3, ckpt_every=3)
         config.data.image_aug = True
+        config.data.masks = config.data.keypoints = masks
         config.data.device_transforms = on
         wd = str(tmp_path / f"run{on}")
         loop.train(config, wd)

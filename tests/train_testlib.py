@@ -116,6 +116,21 @@ def write_dataset(root: str, *, n_tasks: int = 2, demos: int = 2, length: int = 
     return root
 
 
+def annotate_randomly(root: str, *, n_patches: int = 64, n_slots: int = 7, seed: int = 6):
+    """Adds an annotator's keys to every task file under `root`, as `oat_jax.annotate`
+    writes them: soft masks `(T, N, n_patches)` float16 (Dirichlet rows, summing to 1 over
+    slots) and visible keypoints `(T, 3)` inside a 64 px frame."""
+    from oat_jax.data import hdf5, pipeline
+    r = np.random.default_rng(seed)
+    for f in pipeline.open_task_files(root):
+        masks = [r.dirichlet(np.ones(n_slots), size=(int(n), n_patches)).transpose(0, 2, 1)
+                 .astype(np.float16) for n in f.lengths]
+        kps = [np.concatenate([r.uniform(4, 60, (int(n), 2)), np.ones((int(n), 1))], 1)
+               .astype(np.float32) for n in f.lengths]
+        hdf5.append_annotations(f.path, hdf5.OBJECT_MASKS, masks)
+        hdf5.append_annotations(f.path, hdf5.GRIPPER_KP, kps)
+
+
 def _write_unvalidated(path, demos, instruction):
     """A file the validating writer would refuse (NaN actions), as a corrupt download."""
     import json
