@@ -86,6 +86,12 @@ class PipelineSpec:
         return g, g
 
     @property
+    def step_crops(self) -> bool:
+        """Whether the train step applies the random crop (to the image and to stored
+        masks) from the tables the loader sends (`device_transforms.finish`)."""
+        return self.device_transforms and self.image_aug
+
+    @property
     def wants_masks(self) -> bool:
         return "masks" in self.fields and self.masks != "none"
 
@@ -229,7 +235,7 @@ class FrameLoader(grain.transforms.RandomMap):
         if image.shape != (s, s, 3):
             raise ValueError(f"{f.path} demo {di} t={t}: image {image.shape} != {(s, s, 3)}")
         sample = {"frame": np.asarray([fi, di, t], np.int32)}
-        if spec.device_transforms and spec.image_aug:   # cropped in the train step
+        if spec.step_crops:
             sample.update(T.crop_tables(box, out_hw, out_hw))
         elif box != T.FULL_BOX:
             image = T.to_uint8(T.crop_and_resize(image, box, out_hw))
@@ -246,8 +252,7 @@ class FrameLoader(grain.transforms.RandomMap):
                     sample["object_masks"] = T.oracle_masks(seg, spec.n_slots, spec.grid)
             else:
                 masks = np.asarray(f.read(di, hdf5.OBJECT_MASKS, t), np.float32)
-                host_crop = not (spec.device_transforms and spec.image_aug)   # else: the step's
-                if host_crop and box != T.FULL_BOX:
+                if not spec.step_crops and box != T.FULL_BOX:
                     masks = T.crop_masks(masks, box, spec.grid, out_hw)
                 sample["object_masks"] = masks
 
