@@ -40,14 +40,16 @@
 # then `CALL_S=540 EVERY=6000 STAGES="learned heldout annot"` (472 s: heldout 52 s, annot
 # 22 s). learned trained oat to step 6000 at 1,486 samples/s (the oracle-label run: 2,418
 # on an H100 in session 36) in 379 s of its 400 s budget, which left nothing for the eval.
-# Next, on a fresh machine (~1,100 s with its ~160 s start): `STAGES="data objects gripper
-# annotate heldout annot" bash bench/gpu_claims.sh` (~380 s), then on the warm machine
-# `EVERY=6000 STAGES=learned bash bench/gpu_claims.sh` (learned's cap 540 s: ~60 s start
-# and compile, ~280 s training, ~100 s eval). Then, if time is left, slots15 (`EVERY=6000
-# VARIANTS=slots15 STAGES=claims ... 450`: its training ~300 s, eval ~80 s) and `python
-# bench/train_throughput.py --sizes=sim_256 --tokenizers=oat,objects,single,oat_attnpool
-# --modes=full --batches=64` (~2 min), which asks whether session 37's slow single and
-# objects_only runs were the variants (odd sequence lengths) or the machine.
+# Session 40 (one H200, no failed start) ran the rest in six chained calls, 1,559 s held:
+# `CALL_S=540 STAGES="data objects gripper annotate heldout annot" bash bench/gpu_claims.sh`
+# (249 s), `EVERY=6000 STAGES=learned bash bench/gpu_claims.sh` (247 s: training 179 s at
+# 2,988 samples/s, eval 60 s), then one run per call with its own RUNS (sim_claims.py
+# refuses a run with another eval_every in an existing --out): `EVERY=6000 VARIANTS=slots15
+# RUNS=runs/abl STAGES=claims ... 480` (224 s), the same with `VARIANTS=oat RUNS=runs/oracle
+# ... 255` (226 s), `VARIANTS=attnpool SEEDS=1 RUNS=runs/abl1 ... 290` and `VARIANTS=
+# objects_only SEEDS=1 RUNS=runs/abl1o ... 290` (~238 s each), and `python
+# bench/train_throughput.py --sizes=sim_256 --tokenizers=oat,objects,single,oat_attnpool,patches
+# --modes=full --batches=64 --time_budget_s=130` (56 s).
 #
 #   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000 VARIANTS=oat,patches SEEDS=0] \
 #   [DATA_DIR=data/sim20 DEMOS=20 SUITES=spatial,object,goal,long EPISODES=5 WARMUP=] \
