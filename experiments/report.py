@@ -81,7 +81,8 @@ SMOOTH_LOGS = 10       # trailing-mean window of the accuracy curves, in logged 
 SUITE_ORDER = ("spatial", "object", "goal", "long")     # oat_jax.sim.tasks.SUITES
 MULTI_GOAL_SUITES = ("long",)   # two goals per task: the table adds the subgoal rate
 # The paper's ablation order first; anything else after, in order of appearance.
-VARIANT_ORDER = ("patches", "single", "objects_only", "attnpool", "oat", "grid5", "slots15")
+VARIANT_ORDER = ("patches", "single", "objects_only", "attnpool", "oat", "grid5", "slots15",
+                 "batch3x")
 AVERAGE = "average"
 
 
@@ -133,6 +134,7 @@ class RunData:
     curve: dict[str, np.ndarray]
     samples_per_s: float | None           # mean over logged intervals
     visual_tokens: int | None             # tokens per sample - text tokens (from the logs)
+    batch: int | None                     # train.batch_size of its config
     evals: dict[int, dict]                # step -> results.jsonl row
 
 
@@ -184,6 +186,7 @@ def load_runs(results_dir: str) -> dict[str, RunData]:
         out[name] = RunData(name, variant, seed, training_curve(metrics),
                             float(np.mean(sps)) if sps else None,
                             _visual_tokens(metrics, config),
+                            config.get("train", {}).get("batch_size"),
                             {int(r["step"]): r for r in mine})   # a repeated step: the last
     return out
 
@@ -410,9 +413,11 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
         success[v] = success_summary(rs, suites)
         sps = [r.samples_per_s for r in rs if r.samples_per_s]
         toks = {r.visual_tokens for r in rs if r.visual_tokens is not None}
+        batches = {r.batch for r in rs if r.batch is not None}
         training[v] = {"seeds": [r.seed for r in rs],
                        "samples_per_s": float(np.mean(sps)) if sps else None,
-                       "visual_tokens": toks.pop() if len(toks) == 1 else None}
+                       "visual_tokens": toks.pop() if len(toks) == 1 else None,
+                       "batch": batches.pop() if len(batches) == 1 else None}
 
     ratio: dict[str, Any] = {"baseline": baseline, "goal_ratio": goal_ratio,
                              "smooth_logs": int(smooth_logs)}
@@ -614,13 +619,14 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
                      f"{', '.join(summary['devices']) or 'unknown'}.")
     lines += ["", "Success rate (%), mean ± SE (binomial over episodes with one seed, over "
               "seeds with several), at each variant's last checkpoint:", ""]
-    head = ["Method", "visual tokens", "seeds", "step"] + [s.capitalize() for s in suites] + \
+    head = ["Method", "visual tokens", "batch", "seeds", "step"] + [s.capitalize() for s in suites] + \
         ["Average"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     has_subgoals = False
     for v in summary["variants"]:
         s, t = summary["success"][v], summary["training"][v]
-        cells = [v, _fmt(t["visual_tokens"], "d"), str(s["seeds"]), _fmt(s["step"], "d")]
+        cells = [v, _fmt(t["visual_tokens"], "d"), _fmt(t["batch"], "d"), str(s["seeds"]),
+                 _fmt(s["step"], "d")]
         for col in list(suites) + [AVERAGE]:
             x = s["table"].get(col)
             cell = "-" if x is None else _pct(x["mean"], x["se"])

@@ -79,7 +79,7 @@ def handmade(tmp_path):
     for name, visual in (("patches-s0", 60), ("oat-s0", 16), ("oat-s1", 16)):
         # the rows say 100 tokens per sample; the text row is 100 - visual long
         with open(runs / name / "config.json", "w") as f:
-            json.dump({"tokenizer": {"max_len": 100 - visual}}, f)
+            json.dump({"tokenizer": {"max_len": 100 - visual}, "train": {"batch_size": 4}}, f)
     rows = [
         _row("patches-s0", "patches", 0, 20, {"spatial": (0.3, 0.05), "object": (0.2, 0.04),
                                               "average": (0.25, 0.032)}),
@@ -147,11 +147,12 @@ def test_report_numbers_on_handmade_runs(handmade):
     assert pt["curves"]["spatial"]["mean"] == [0.3, 0.5]
     assert s["training"]["patches"]["visual_tokens"] == 60
     assert s["training"]["oat"]["visual_tokens"] == 16
+    assert s["training"]["oat"]["batch"] == 4   # the configs' train.batch_size
 
     md = (root / "report" / "results.md").read_text()
-    assert "| Method | visual tokens | seeds | step | Spatial | Object | Average |" in md
-    assert "| patches | 60 | 1 | 40 | 50.0 ± 5.0 | 40.0 ± 6.0 | 45.0 ± 3.9 |" in md
-    assert "| oat | 16 | 2 | 20 | 50.0 ± 10.0 | 60.0 ± 10.0 | 55.0 ± 0.0 |" in md
+    assert "| Method | visual tokens | batch | seeds | step | Spatial | Object | Average |" in md
+    assert "| patches | 60 | 4 | 1 | 40 | 50.0 ± 5.0 | 40.0 ± 6.0 | 45.0 ± 3.9 |" in md
+    assert "| oat | 16 | 4 | 2 | 20 | 50.0 ± 10.0 | 60.0 ± 10.0 | 55.0 ± 0.0 |" in md
     assert (f"| {13.125:.1f} | {13.125 / 45:.3f} | {(5 + 0.2 / 0.3 * 5) / 45:.3f}-"
             f"{18 / 45:.3f} | met |") in md
     assert "| 45.0 | 1.000 | - | (baseline) |" in md
@@ -223,7 +224,7 @@ def test_report_adds_subgoal_rates_on_the_long_suite(tmp_path):
     assert s["success"]["patches"]["table"]["long"]["subgoal"] == pytest.approx(0.25)
     assert "subgoal" not in s["success"]["oat"]["table"]["spatial"]   # one goal: = success
     md = (tmp_path / "report" / "results.md").read_text()
-    assert "| patches | - | 1 | 10 | 20.0 ± 5.0 | 0.0 ± 0.0 (subgoals 25.0) |" in md
+    assert "| patches | - | - | 1 | 10 | 20.0 ± 5.0 | 0.0 ± 0.0 (subgoals 25.0) |" in md
     assert f"| 5.0 ± 5.0 (subgoals {40.0:.1f}) |" in md       # (0.1 + 0) / 2, SE over seeds
     del rows[0]["suites"]["long"]["subgoal_rate"]             # a row from before the rate
     _write_jsonl(str(tmp_path / "results.jsonl"), rows)
@@ -535,7 +536,8 @@ def test_driver_end_to_end_two_variants_resumable(tmp_path, monkeypatch):
         assert s["time_to_baseline"]["variants"]["oat"]["ratio"] == pytest.approx(t / total)
     assert s["training"]["patches"]["visual_tokens"] == 64    # 8 x 8 patches
     assert s["training"]["oat"]["visual_tokens"] == 7 + 9     # slots + 3 x 3 agent grid
-    assert "| patches | 64 | 1 | 4 |" in (out / "report" / "results.md").read_text()
+    assert s["training"]["oat"]["batch"] == 4                 # --set train.batch_size=4
+    assert "| patches | 64 | 4 | 1 | 4 |" in (out / "report" / "results.md").read_text()
 
     # resumable: the same call trains and evaluates nothing
     before = (out / "results.jsonl").read_bytes()

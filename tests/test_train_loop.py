@@ -133,6 +133,9 @@ def test_configs_build_and_variants():
         VLAConfig.from_config({**c.model.to_dict(), "attention_impl": None})
     c = tl.load_config("oat_7b", "lora,grid5,slots15")
     assert (c.model.lora_rank, c.model.grid_size, c.model.n_slots) == (32, 5, 15)
+    # the larger batch fewer tokens allow: the sim configs' batch, tripled
+    assert tl.load_config("sim_256", "batch3x").train.batch_size == \
+        3 * tl.load_config("sim_256", "").train.batch_size == 192
     with pytest.raises(ValueError, match="unknown config variant 'grid7'"):
         tl.load_config("oat_7b", "grid7")
     c = tl.load_config("gripper_sim", "pixels224")   # a ViT-free detector at 224 px
