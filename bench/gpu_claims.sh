@@ -50,6 +50,9 @@
 # objects_only SEEDS=1 RUNS=runs/abl1o ... 290` (~238 s each), and `python
 # bench/train_throughput.py --sizes=sim_256 --tokenizers=oat,objects,single,oat_attnpool,patches
 # --modes=full --batches=64 --time_budget_s=130` (56 s).
+# Next: the batch oat's tokens allow, on an H100 (to merge with session 36's H100 baseline
+# record for the wall-time ratio): `EVERY=2000 VARIANTS=batch3x RUNS=runs/b3 STAGES=claims
+# bash bench/gpu_claims.sh 560`, twice (training ~380 s, evals ~120 s; an estimate).
 #
 #   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000 VARIANTS=oat,patches SEEDS=0] \
 #   [DATA_DIR=data/sim20 DEMOS=20 SUITES=spatial,object,goal,long EPISODES=5 WARMUP=] \
