@@ -13,7 +13,8 @@ Expect (measured on one H100, session 39, `bench/gpu_claims.sh`'s shorter schedu
 at 23.5 steps/s after a 24 s compile): training `patch_acc` 0.95, `px_err` 1.2 px at 128
 px; on 320 held-out frames of the four suites (`annotator_eval --episodes_per_task=1`,
 docs/results.md) the keypoint within one patch on 99.7 %, in the same patch on 85 %, 2.0 px
-mean error at 224 px, IoU > 0.8 of the 64x32 box on 89 %. The full 20K steps: not run.
+mean error at 224 px, IoU > 0.8 of the 64x32 box on 89 %. Session 40's rerun on one H200
+(82 steps/s): within one patch on 100 %, same patch 87 %, 2.0 px. The full 20K steps: not run.
 
 `:pixels224`: the paper's resolution, the 'pixels' detector (one 16 px strided conv and three
 residual 3x3 convs on the 14x14 grid, no ViT), generating its own data on first use (all four
