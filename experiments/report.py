@@ -388,6 +388,12 @@ def pooled_summary(by_variant: Mapping[str, Sequence[RunData]], suites: Sequence
     return out
 
 
+def _common(values: Sequence[Any]) -> Any:
+    """The one value the seeds share, None values aside (None if they differ or none has one)."""
+    known = {x for x in values if x is not None}
+    return known.pop() if len(known) == 1 else None
+
+
 def summarize(runs: dict[str, RunData], baseline: str = "patches",
               goal_ratio: float = GOAL_RATIO, smooth_logs: int = SMOOTH_LOGS,
               pool_from_step: int | None = None, pool_against: str = "oat") -> dict:
@@ -412,12 +418,10 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
             accuracy[v]["final_step"] = int(min(c["step"][-1] for c in curves))
         success[v] = success_summary(rs, suites)
         sps = [r.samples_per_s for r in rs if r.samples_per_s]
-        toks = {r.visual_tokens for r in rs if r.visual_tokens is not None}
-        batches = {r.batch for r in rs if r.batch is not None}
         training[v] = {"seeds": [r.seed for r in rs],
                        "samples_per_s": float(np.mean(sps)) if sps else None,
-                       "visual_tokens": toks.pop() if len(toks) == 1 else None,
-                       "batch": batches.pop() if len(batches) == 1 else None}
+                       "visual_tokens": _common([r.visual_tokens for r in rs]),
+                       "batch": _common([r.batch for r in rs])}
 
     ratio: dict[str, Any] = {"baseline": baseline, "goal_ratio": goal_ratio,
                              "smooth_logs": int(smooth_logs)}
@@ -619,8 +623,8 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
                      f"{', '.join(summary['devices']) or 'unknown'}.")
     lines += ["", "Success rate (%), mean ± SE (binomial over episodes with one seed, over "
               "seeds with several), at each variant's last checkpoint:", ""]
-    head = ["Method", "visual tokens", "batch", "seeds", "step"] + [s.capitalize() for s in suites] + \
-        ["Average"]
+    head = (["Method", "visual tokens", "batch", "seeds", "step"]
+            + [s.capitalize() for s in suites] + ["Average"])
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     has_subgoals = False
     for v in summary["variants"]:

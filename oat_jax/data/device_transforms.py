@@ -28,6 +28,12 @@ from oat_jax.data import transforms
 Batch = dict[str, jax.Array]
 
 
+def _crop_row(pixels: jax.Array, y: jax.Array, x: jax.Array, w: jax.Array) -> jax.Array:
+    """One row's bilinear crop from its tables (`transforms.crop_tables`): the reference's
+    own lerp, `(H, W, C)` -> `(n, n, C)` float32."""
+    return transforms.lerp_taps(pixels, y[0], y[1], w[0], x[0], x[1], w[1], xp=jnp)
+
+
 def crop_images(images: jax.Array, crop_y: jax.Array, crop_x: jax.Array,
                 crop_w: jax.Array) -> jax.Array:
     """Each row's own bilinear crop, rounded to uint8 as `transforms.to_uint8`.
@@ -39,9 +45,7 @@ def crop_images(images: jax.Array, crop_y: jax.Array, crop_x: jax.Array,
     Returns:
       `(B, n, n, 3)` uint8.
     """
-    def one(image, y, x, w):   # one row's taps: the reference's own lerp
-        return transforms.lerp_taps(image, y[0], y[1], w[0], x[0], x[1], w[1], xp=jnp)
-    return transforms.to_uint8(jax.vmap(one)(images, crop_y, crop_x, crop_w), xp=jnp)
+    return transforms.to_uint8(jax.vmap(_crop_row)(images, crop_y, crop_x, crop_w), xp=jnp)
 
 
 def crop_masks(masks: jax.Array, crop_y: jax.Array, crop_x: jax.Array, crop_w: jax.Array,
@@ -57,8 +61,8 @@ def crop_masks(masks: jax.Array, crop_y: jax.Array, crop_x: jax.Array, crop_w: j
       `(B, N, Hp*Wp)` float32.
     """
     def one(m, y, x, w):
-        taps = lambda p: transforms.lerp_taps(p, y[0], y[1], w[0], x[0], x[1], w[1], xp=jnp)
-        return transforms.resample_masks(m, grid_hw, image_hw, taps, xp=jnp)
+        return transforms.resample_masks(m, grid_hw, image_hw,
+                                         lambda p: _crop_row(p, y, x, w), xp=jnp)
     return jax.vmap(one)(masks, crop_y, crop_x, crop_w)
 
 
