@@ -102,7 +102,8 @@ def base() -> ml_collections.ConfigDict:
     tr.init_allow_missing = ("visual_tokenizer",)  # new modules absent from init_from
     tr.log_every = 50                  # steps per host sync / metrics row
     tr.ckpt_every = 1000
-    tr.keep = 3
+    tr.keep = 3                        # newest checkpoints kept
+    tr.keep_every = 0                  # > 0: multiples of it are kept too (sim_claims' evals)
     tr.async_ckpt = True
     tr.resume_step = -1                # -1: the newest checkpoint
     tr.compile_fast = False            # unoptimised XLA: ~2x faster compile, ~2x slower steps

@@ -75,7 +75,9 @@ EXIT_BUDGET = 3                   # a worker stopped early to keep the time budg
 GRACE_S = 15.0                    # SIGINT -> SIGKILL
 # Set by the driver's own flags; --set may not touch them.
 DRIVER_KEYS = {"seed": "--seeds", "train.steps": "--steps", "train.ckpt_every": "--eval_every",
-               "train.keep": "(every checkpoint is kept)", "resume": "(runs always resume)"}
+               "train.keep": "(every eval checkpoint is kept)",
+               "train.keep_every": "(every eval checkpoint is kept)",
+               "resume": "(runs always resume)"}
 DRIVER_DEFAULTS = {"train.tqdm": "False"}     # a progress bar only clutters train.log
 # Eval settings that change results; a later call must repeat them.
 EVAL_KEYS = ("tasks", "episodes_per_task", "max_steps", "seed", "init_seed")
@@ -209,7 +211,8 @@ class Experiment:
         return ([sys.executable, os.path.join(ROOT, "train.py"), f"--config={spec}",
                  f"--workdir={self.workdir(run)}", f"--config.seed={run.seed}",
                  f"--config.train.steps={self.steps}", f"--config.train.ckpt_every={self.every}",
-                 f"--config.train.keep={len(self.ckpt_steps)}"]
+                 # the eval checkpoints and the newest (a stopped run's, off the grid)
+                 "--config.train.keep=1", f"--config.train.keep_every={self.every}"]
                 + [f"--config.{k}={v}" for k, v in self.overrides.items()])
 
 

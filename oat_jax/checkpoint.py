@@ -28,6 +28,7 @@ import jax
 import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
+from orbax.checkpoint.checkpoint_managers import preservation_policy as preservation
 
 from oat_jax.actions import NormStats
 
@@ -37,7 +38,8 @@ MODEL, OPT, DATA, META = "model", "opt", "data", "meta"
 # Config keys a resumed run may change: they do not affect the trajectory of the state.
 RESUME_FREE_KEYS = frozenset({
     "resume", "train.steps", "train.resume_step", "train.log_every", "train.ckpt_every",
-    "train.keep", "train.async_ckpt", "train.tqdm", "train.plot", "train.sync_every",
+    "train.keep", "train.keep_every", "train.async_ckpt", "train.tqdm", "train.plot",
+    "train.sync_every",
     "data.num_workers", "data.read_threads", "data.prefetch", "data.generate",
 })
 
@@ -168,14 +170,22 @@ class Checkpointer:
     Args:
       workdir: checkpoints go to `<workdir>/checkpoints`.
       keep: keep the newest N checkpoints (older ones are deleted after a newer one commits).
+      keep_every: > 0: checkpoints at multiples of it are kept as well (a run's periodic
+        ones outlive the off-grid checkpoint an interrupted run saves on its way out).
       async_save: write in a background thread (device->host copy happens before `save`
         returns, so the caller may donate the state's buffers right after).
     """
 
-    def __init__(self, workdir: str, *, keep: int = 3, async_save: bool = True):
+    def __init__(self, workdir: str, *, keep: int = 3, keep_every: int = 0,
+                 async_save: bool = True):
+        if keep < 1 or keep_every < 0:
+            raise ValueError(f"keep must be >= 1 and keep_every >= 0; got {keep}, {keep_every}")
         self.directory = os.path.abspath(os.path.join(workdir, CKPT_DIR))
+        retention = (dict(max_to_keep=keep) if not keep_every else dict(
+            preservation_policy=preservation.AnyPreservationPolicy(
+                [preservation.LatestN(keep), preservation.EveryNSteps(keep_every)])))
         options = ocp.CheckpointManagerOptions(
-            max_to_keep=keep, create=True, enable_async_checkpointing=async_save)
+            create=True, enable_async_checkpointing=async_save, **retention)
         self._mgr = ocp.CheckpointManager(self.directory, options=options,
                                           item_handlers=_item_handlers())
 

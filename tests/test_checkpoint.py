@@ -66,6 +66,22 @@ def test_round_trip_is_exact_and_continues_identically(tmp_path):
     assert ck2.steps() == [4, 5]
 
 
+def test_keep_every_outlives_keep_and_only_the_newest_off_grid_step_stays(tmp_path):
+    """keep=1, keep_every=4 (sim_claims: its eval checkpoints and a stopped run's newest):
+    after each save the multiples of 4 so far and the newest step remain."""
+    _, st, _ = _trained(steps=1)
+    ck = ckpt_lib.Checkpointer(str(tmp_path), keep=1, keep_every=4)
+    kept = []
+    for s in (3, 4, 6, 7, 8, 10, 12):
+        ck.save(s, st, config=_cfg())
+        ck.wait()
+        kept.append(ck.steps())
+    ck.close()
+    assert kept == [[3], [4], [4, 6], [4, 7], [4, 8], [4, 8, 10], [4, 8, 12]]
+    with pytest.raises(ValueError, match="keep must be >= 1 and keep_every >= 0; got 0, 0"):
+        ckpt_lib.Checkpointer(str(tmp_path), keep=0)
+
+
 def test_mismatched_config_and_shapes_are_refused(tmp_path):
     f, st, _ = _trained()
     ck = ckpt_lib.Checkpointer(str(tmp_path))

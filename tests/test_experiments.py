@@ -369,8 +369,9 @@ def test_driver_validates_before_running(tmp_path, capsys):
     assert "configs/tiny.py:patches " in cmds[0] and "--workdir=" + str(
         tmp_path / "x" / "runs" / "patches-s0") in cmds[0]
     assert "configs/tiny.py " in cmds[1] and "--config.seed=1" in cmds[3]
-    for c in cmds:   # every checkpoint 4, 8, 10 is kept for the evals
-        assert "--config.train.keep=3" in c and "--config.train.batch_size=4" in c
+    for c in cmds:   # checkpoints 4, 8 and the newest (10) are kept for the evals
+        assert "--config.train.keep=1 --config.train.keep_every=4" in c
+        assert "--config.train.batch_size=4" in c
     assert not os.path.exists(tmp_path / "x")               # a dry run writes nothing
     for bad, says in ((["--variants=nope"], "unknown config variant"),
                       (["--variants=oat", "--set", "train.steps=3"], "--steps"),

@@ -7,12 +7,14 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
 
 from oat_jax import checkpoint as ckpt_lib
 from oat_jax.train import flops as flops_lib
+from oat_jax.train import interrupt
 from oat_jax.train import loop
 from oat_jax.train import metrics as metrics_lib
 
@@ -94,6 +96,52 @@ def test_sigkill_then_resume_is_bit_exact(run, tmp_path):
     vb, _, _ = ckpt_lib.load_for_inference(cut)
     import jax
     jax.tree.map(np.testing.assert_array_equal, va, vb)
+
+
+@pytest.mark.slow
+def test_sigint_saves_the_step_it_stopped_at_and_resumes_bit_exact(run, tmp_path):
+    """SIGINT while step 10 is logged, in a run that would checkpoint only at step 40 (a
+    driver's deadline, Ctrl-C): the loop finishes the step after it, logs and saves it and
+    exits; the same command continues from step 11 and every step's metrics and the final
+    weights equal the uninterrupted run's."""
+    data, ref, cache = run
+    cut = str(tmp_path / "cut")
+    r = tl.run_training(cache, data, cut, steps=STEPS, kill_at=10, kill_signal="INT",
+                        ckpt_every=40)
+    assert r.returncode == -signal.SIGINT, r.stderr[-3000:]   # KeyboardInterrupt's exit
+    assert "SIGINT: stopping after this step" in r.stderr
+    assert ckpt_lib.Checkpointer(cut).steps() == [11]
+    assert sorted(_per_step(cut)) == list(range(1, 12))
+    r = tl.run_training(cache, data, cut, steps=STEPS, ckpt_every=40)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert _per_step(ref) == _per_step(cut)
+    assert ckpt_lib.Checkpointer(cut).steps() == [40, 80]   # keep=2; step 11 is gone
+    va, _, _ = ckpt_lib.load_for_inference(ref)
+    vb, _, _ = ckpt_lib.load_for_inference(cut)
+    import jax
+    jax.tree.map(np.testing.assert_array_equal, va, vb)
+
+
+def test_stop_request_holds_the_first_signal_and_lets_the_second_through():
+    before = {s: signal.getsignal(s) for s in interrupt.SIGNALS}
+    with interrupt.StopRequest() as stop:
+        assert not stop.requested and not stop.agreed(sync=True)
+        signal.raise_signal(signal.SIGTERM)        # held: the loop finishes its step
+        assert stop.received == signal.SIGTERM and stop.agreed(sync=False)
+        # the handlers it replaced are back, so a second signal acts at once
+        assert {s: signal.getsignal(s) for s in interrupt.SIGNALS} == before
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    assert {s: signal.getsignal(s) for s in interrupt.SIGNALS} == before
+    # Off the main thread (where Python delivers no signal) it leaves the handlers alone.
+    def in_thread():
+        with interrupt.StopRequest():
+            seen.append({s: signal.getsignal(s) for s in interrupt.SIGNALS})
+    seen = []
+    t = threading.Thread(target=in_thread)
+    t.start()
+    t.join()
+    assert seen == [before]
 
 
 @pytest.mark.slow

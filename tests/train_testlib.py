@@ -172,20 +172,21 @@ def tiny_config(data_dir: str, **train):
     return c
 
 
-# A training run in a subprocess (what a user's `python train.py` does), optionally killed
-# with SIGKILL when it is about to log step `kill_at`. The persistent compilation cache
+# A training run in a subprocess (what a user's `python train.py` does), optionally sent
+# `kill_signal` (SIGKILL: no cleanup; SIGINT / SIGTERM: what Ctrl-C, a driver's deadline or a
+# scheduler's preemption sends) when it is about to log step `kill_at`. The persistent compilation cache
 # makes every run after the first skip XLA compilation (same config -> same programs).
 RUNNER = """
 import os, signal, sys
 sys.path.insert(0, __TESTS__)
 import train_testlib as tl
 from oat_jax.train import loop, metrics
-data, workdir, steps, kill_at, stage, plot, ckpt_every = sys.argv[1:8]
+data, workdir, steps, kill_at, stage, plot, ckpt_every, sig = sys.argv[1:9]
 if int(kill_at):
     write = metrics.MetricWriter.write
     def write_then_die(self, step, scalars):
-        if step == int(kill_at):
-            os.kill(os.getpid(), signal.SIGKILL)   # mid-run: no cleanup, no flush
+        if step == int(kill_at):   # SIGKILL: mid-run, no cleanup, no flush
+            os.kill(os.getpid(), getattr(signal, "SIG" + sig))
         write(self, step, scalars)
     metrics.MetricWriter.write = write_then_die
 c = tl.tiny_config(data, steps=int(steps), plot=plot == "1", ckpt_every=int(ckpt_every))
@@ -196,12 +197,13 @@ loop.train(c, workdir)
 
 
 def run_training(cache_dir, data: str, workdir: str, *, steps: int, kill_at: int = 0,
-                 stage: str = "vla", plot: bool = False,
+                 kill_signal: str = "KILL", stage: str = "vla", plot: bool = False,
                  ckpt_every: int = 4) -> subprocess.CompletedProcess:
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache_dir),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     return subprocess.run([sys.executable, "-c", RUNNER, data, workdir, str(steps),
-                           str(kill_at), stage, "1" if plot else "0", str(ckpt_every)],
+                           str(kill_at), stage, "1" if plot else "0", str(ckpt_every),
+                           kill_signal],
                           env=env,
                           capture_output=True, text=True, timeout=500)

@@ -43,6 +43,7 @@ from oat_jax.data import device_transforms
 from oat_jax.data import pipeline
 from oat_jax.data import stats as stats_lib
 from oat_jax.train import flops as flops_lib
+from oat_jax.train import interrupt as interrupt_lib
 from oat_jax.train import mesh as mesh_lib
 from oat_jax.train import metrics as metrics_lib
 from oat_jax.train import optim
@@ -444,6 +445,23 @@ def _finishing(loss_fn: step_lib.LossFn, spec: pipeline.PipelineSpec) -> step_li
     return finished
 
 
+def _interval_metrics(host: list[dict], steps_per_s: float, input_wait_frac: float,
+                      batch_size: int, tokens_per_sample: int, flops_per_device: float,
+                      peak: float | None) -> dict[str, float]:
+    """One metrics row: the mean of the interval's per-step metrics and its rates.
+
+    Steps are dispatched asynchronously, so the host waits either for the device or for the
+    next batch: a large `input_wait_frac` means the input pipeline, not the model, sets
+    samples/s."""
+    out = metrics_lib.mean_metrics(host)
+    out.update(steps_per_s=steps_per_s, samples_per_s=steps_per_s * batch_size,
+               tokens_per_s=steps_per_s * batch_size * tokens_per_sample,
+               input_wait_frac=input_wait_frac)
+    if peak:
+        out["mfu"] = flops_per_device * steps_per_s / peak
+    return out
+
+
 def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
     """Trains per `config` in `workdir`; returns the last logged metrics."""
     check_config(config)
@@ -467,7 +485,8 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
         process_count=jax.process_count(), read_threads=config.data.read_threads,
         prefetch=config.data.prefetch, num_workers=config.data.num_workers))
 
-    ckpt = ckpt_lib.Checkpointer(workdir, keep=tc.keep, async_save=tc.async_ckpt)
+    ckpt = ckpt_lib.Checkpointer(workdir, keep=tc.keep, keep_every=tc.keep_every,
+                                async_save=tc.async_ckpt)
     state = _restore_or_init(config, workdir, factory, ckpt, data_iter, data.stats)
     start = int(jax.device_get(state.step))
     # Written once the state is known to match (a refused resume leaves the old one).
@@ -510,42 +529,43 @@ def train(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
     t_last, n_since, step = time.perf_counter(), 0, start
     waited, warned = 0.0, False  # host seconds spent waiting for the input this interval
     try:
-        while step < tc.steps:
-            if batch is None:
-                t_wait = time.perf_counter()
-                batch = mesh_lib.global_batch(next(data_iter), bsharding)
-                waited += time.perf_counter() - t_wait
-            state, m = compiled(state, batch)
-            batch, step, n_since = None, step + 1, n_since + 1
-            pending.append(m)
-            if step % tc.log_every == 0 or step == tc.steps:
-                host = jax.device_get(pending)  # the one host sync of the interval
-                wall = time.perf_counter() - t_last
-                sps = n_since / wall
-                last = metrics_lib.mean_metrics(host)
-                # Steps are dispatched asynchronously, so the host waits either for the
-                # device or for the next batch: a large share of the latter means the input
-                # pipeline, not the model, sets samples/s.
-                last.update(steps_per_s=sps, samples_per_s=sps * tc.batch_size,
-                            tokens_per_s=sps * tc.batch_size * stage.tokens_per_sample,
-                            input_wait_frac=min(1.0, waited / wall))
-                if last["input_wait_frac"] > INPUT_BOUND and step > tc.log_every and not warned:
-                    warned = True
-                    logging.warning(
-                        "input-bound: %.0f%% of the last %d steps' wall time went to waiting "
-                        "for batches (data.num_workers=%d, read_threads=%d); more workers or "
-                        "a cheaper loader would raise samples/s (bench/loader_throughput.py)",
-                        100 * last["input_wait_frac"], n_since, config.data.num_workers,
-                        config.data.read_threads)
-                if peak:
-                    last["mfu"] = flops_per_step * sps / (peak * jax.device_count())
-                if not np.isfinite(last["loss"]):
-                    raise FloatingPointError(f"loss is {last['loss']} at step {step}")
-                writer.write(step, last)
-                writer.advance(n_since, {"loss": last["loss"]})
-                pending, t_last, n_since, waited = [], time.perf_counter(), 0, 0.0
-            if step % tc.ckpt_every == 0 or step == tc.steps:
-                ckpt.save(step, state, data_iter=data_iter, **ckpt_kw)
+        with interrupt_lib.StopRequest() as stop:
+            while step < tc.steps:
+                if batch is None:
+                    t_wait = time.perf_counter()
+                    batch = mesh_lib.global_batch(next(data_iter), bsharding)
+                    waited += time.perf_counter() - t_wait
+                state, m = compiled(state, batch)
+                batch, step, n_since = None, step + 1, n_since + 1
+                pending.append(m)
+                # A SIGINT / SIGTERM since the last step: log, save and leave at this one.
+                stopping = step < tc.steps and stop.agreed(sync=step % tc.log_every == 0)
+                if step % tc.log_every == 0 or step == tc.steps or stopping:
+                    host = jax.device_get(pending)  # the one host sync of the interval
+                    wall = time.perf_counter() - t_last
+                    last = _interval_metrics(host, n_since / wall, min(1.0, waited / wall),
+                                             tc.batch_size, stage.tokens_per_sample,
+                                             flops_per_step / jax.device_count(), peak)
+                    if last["input_wait_frac"] > INPUT_BOUND and step > tc.log_every \
+                            and not warned:
+                        warned = True
+                        logging.warning(
+                            "input-bound: %.0f%% of the last %d steps' wall time went to "
+                            "waiting for batches (data.num_workers=%d, read_threads=%d); more "
+                            "workers or a cheaper loader would raise samples/s "
+                            "(bench/loader_throughput.py)", 100 * last["input_wait_frac"],
+                            n_since, config.data.num_workers, config.data.read_threads)
+                    if not np.isfinite(last["loss"]):
+                        raise FloatingPointError(f"loss is {last['loss']} at step {step}")
+                    writer.write(step, last)
+                    writer.advance(n_since, {"loss": last["loss"]})
+                    pending, t_last, n_since, waited = [], time.perf_counter(), 0, 0.0
+                if step % tc.ckpt_every == 0 or step == tc.steps or stopping:
+                    ckpt.save(step, state, data_iter=data_iter, **ckpt_kw)
+                if stopping:
+                    logging.warning("stopped at step %d of %d; its checkpoint is being written",
+                                    step, tc.steps)
+                    raise KeyboardInterrupt
     finally:
         ckpt.close()
         writer.close()
