@@ -6,6 +6,7 @@ jax initialises, so it cannot be changed inside the test process.
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -137,3 +138,40 @@ def test_sharded_and_two_process_steps_equal_single_device(tmp_path):
         k8 = k.replace("single", "sharded")
         np.testing.assert_allclose(r[k8], r[k], rtol=1e-5, atol=1e-7, err_msg=k)
         np.testing.assert_allclose(m[k8], r[k8], rtol=1e-5, atol=1e-7, err_msg=k)
+
+
+# Each process counts steps; process 1 alone is sent SIGTERM after step 3. Syncs at even
+# steps: both must stop together at step 4, the first sync after the signal.
+STOP_SCRIPT = textwrap.dedent("""
+    import os, signal, sys
+    pid, port, out = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+    os.environ["JAX_PLATFORMS"] = "cpu"
+    import jax
+    jax.distributed.initialize(f"localhost:{port}", num_processes=2, process_id=pid)
+    from oat_jax.train import interrupt
+    with interrupt.StopRequest() as stop:
+        step = 0
+        while step < 10:
+            step += 1
+            if pid == 1 and step == 3:
+                signal.raise_signal(signal.SIGTERM)
+            if stop.agreed(sync=step % 2 == 0):
+                break
+    open(f"{out}.{pid}", "w").write(f"{step} {stop.received}")
+    jax.distributed.shutdown()
+""")
+
+
+@pytest.mark.slow
+def test_processes_agree_to_stop_at_the_first_sync_after_any_signal(tmp_path):
+    script, out = tmp_path / "stop.py", str(tmp_path / "stopped")
+    script.write_text(STOP_SCRIPT)
+    port = _free_port()
+    procs = [subprocess.Popen([sys.executable, str(script), str(pid), str(port), out],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for pid in (0, 1)]
+    for p in procs:
+        o = p.communicate(timeout=120)[0]
+        assert p.returncode == 0, o[-3000:]
+    got = [open(f"{out}.{pid}").read() for pid in (0, 1)]
+    assert got == ["4 None", f"4 {int(signal.SIGTERM)}"]   # process 0 had no signal of its own
