@@ -50,9 +50,13 @@
 # objects_only SEEDS=1 RUNS=runs/abl1o ... 290` (~238 s each), and `python
 # bench/train_throughput.py --sizes=sim_256 --tokenizers=oat,objects,single,oat_attnpool,patches
 # --modes=full --batches=64 --time_budget_s=130` (56 s).
-# Next: the batch oat's tokens allow, on an H100 (to merge with session 36's H100 baseline
-# record for the wall-time ratio): `EVERY=2000 VARIANTS=batch3x RUNS=runs/b3 STAGES=claims
-# bash bench/gpu_claims.sh 560`, twice (training ~380 s, evals ~120 s; an estimate).
+# Session 41 (one H200, after 3 failed starts and 2 machines taken back mid-call):
+# `EVERY=6000 VARIANTS=batch3x RUNS=runs/b3 STAGES=claims ... 470` (dataset 81 s, init
+# 6.4 s, compile 34.7 s, 5,850 steps in 309 s at 3,648 samples/s, then the deadline; no
+# checkpoint then: since fixed, a stopped train.py now checkpoints its step).
+# Next: the same command twice (the second resumes, trains the last steps and evaluates,
+# ~150 s); on an H100 with `EVERY=2000 ... 560` twice its record merges with session 36's
+# H100 baseline for a measured wall-time ratio.
 #
 #   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000 VARIANTS=oat,patches SEEDS=0] \
 #   [DATA_DIR=data/sim20 DEMOS=20 SUITES=spatial,object,goal,long EPISODES=5 WARMUP=] \
