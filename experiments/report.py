@@ -11,6 +11,8 @@ Reads `<results>/results.jsonl` (one row per run and checkpoint step) and each r
   accuracy_vs_wall.png   training action-token accuracy against training wall time, one
                          line per variant, mean ± std over seeds (a band when > 1 seed)
   accuracy_vs_steps.png  the same against steps
+  accuracy_vs_samples.png  the same against training samples (steps x batch: variants of
+                         other batch sizes compare per sample here)
   success_vs_steps.png   eval success against steps, one panel per suite + the average
   success_by_suite.png   the table's success per suite and on average, one bar per variant
                          with its SE (ablations evaluated at one checkpoint read best here)
@@ -42,7 +44,8 @@ Definitions:
   smoothed seed-mean curve: the seed mean at the last step all its seeds logged); a
   variant's time = the first wall time where its seed-mean curve reaches the target, linearly
   interpolated between logged points; ratio = that time / the baseline's total training
-  wall time (the same curve's last point). "per seed": the range of the same ratio from each
+  wall time (the same curve's last point); samples to target = the step where the same
+  curve reaches it (interpolated alike) x the variant's batch. "per seed": the range of the same ratio from each
   seed's own curve, against the same target and baseline time. Wall times compare on one
   card only: a variant whose runs were evaluated on other device kinds than the baseline's
   (records merged from two machines) gets no ratio, and the table says "other card".
@@ -436,6 +439,12 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
             t = time_to_reach(np.asarray(wall), np.asarray(acc), target)
             return t, None if t is None or total <= 0 else t / total
 
+        def samples_to_target(v: str, a: dict) -> float | None:
+            st = time_to_reach(np.asarray(a["step"], np.float64), np.asarray(a["accuracy"]),
+                               target)
+            batch = training[v]["batch"]
+            return None if st is None or batch is None else st * batch
+
         base_cards = devices_of(by_variant[baseline])
         for v, a in accuracy.items():
             t, r = time_and_ratio(a["wall_s"], a["accuracy"])
@@ -447,6 +456,7 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
             if other:   # seconds on another card are not the baseline's seconds
                 r, per_seed = None, {}
             ratio["variants"][v] = {"time_s": t, "ratio": r,
+                                    "samples_to_target": samples_to_target(v, a),
                                     "meets_goal": None if r is None else bool(r <= goal_ratio),
                                     "wall_s": a["wall_s"][-1], "ratio_per_seed": per_seed,
                                     "other_card": other}
@@ -484,7 +494,14 @@ def plot_accuracy(summary: dict, x: str, path: str) -> None:
     colors = _colors(summary["variants"])
     fig, ax = plt.subplots(figsize=(6.0, 4.0))
     for v, a in summary["accuracy"].items():
-        xs, m, sd = (np.asarray(a[k]) for k in (x, "accuracy", "accuracy_std"))
+        if x == "samples":   # steps x batch; a run with no known batch has no samples axis
+            batch = summary["training"][v]["batch"]
+            if batch is None:
+                continue
+            xs = np.asarray(a["step"], np.float64) * batch
+        else:
+            xs = np.asarray(a[x])
+        m, sd = (np.asarray(a[k]) for k in ("accuracy", "accuracy_std"))
         ax.plot(xs, m, color=colors[v], lw=1.5, label=f"{v} ({a['n']} seed{'s' * (a['n'] > 1)})")
         if a["n"] > 1:
             ax.fill_between(xs, m - sd, m + sd, color=colors[v], alpha=0.2, lw=0)
@@ -492,7 +509,8 @@ def plot_accuracy(summary: dict, x: str, path: str) -> None:
     if "target_accuracy" in r:
         ax.axhline(r["target_accuracy"], color="gray", ls="--", lw=0.8,
                    label=f"{r['baseline']} final ({r['target_accuracy']:.3f})")
-    ax.set_xlabel("training wall time (s)" if x == "wall_s" else "step")
+    ax.set_xlabel({"wall_s": "training wall time (s)", "step": "step",
+                   "samples": "training samples"}[x])
     k = r["smooth_logs"]
     ax.set_ylabel("action-token accuracy (train)" if k == 1
                   else f"action-token accuracy (train, mean of {k} logs)")
@@ -649,9 +667,9 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
                   f"({r['target_accuracy']:.3f}, reached by `{r['baseline']}` after "
                   f"{r['baseline_wall_s']:.1f} s; accuracy curves: trailing mean of "
                   f"{r['smooth_logs']} logs); goal: ratio <= {r['goal_ratio']:.2f}:", "",
-                  "| Method | samples/s | training wall (s) | time to target (s) | ratio | "
-                  "per seed | goal |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| Method | samples/s | training wall (s) | time to target (s) | "
+                  "samples to target | ratio | per seed | goal |",
+                  "|---|---|---|---|---|---|---|---|"]
         for v, x in r["variants"].items():
             goal = "-" if x["meets_goal"] is None else ("met" if x["meets_goal"] else "missed")
             if x["time_s"] is None:
@@ -662,6 +680,7 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
                 goal = "(baseline)"
             lines.append(f"| {v} | {_fmt(summary['training'][v]['samples_per_s'], '.1f')} | "
                          f"{x['wall_s']:.1f} | {_fmt(x['time_s'], '.1f')} | "
+                         f"{_fmt(x['samples_to_target'], ',.0f')} | "
                          f"{_fmt(x['ratio'], '.3f')} | {_per_seed(x['ratio_per_seed'])} | "
                          f"{goal} |")
     else:
@@ -669,6 +688,7 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
     lines += _pooled_markdown(summary)
     lines += ["", f"![action-token accuracy vs wall time]({image_prefix}accuracy_vs_wall.png)",
               f"![action-token accuracy vs steps]({image_prefix}accuracy_vs_steps.png)",
+              f"![action-token accuracy vs samples]({image_prefix}accuracy_vs_samples.png)",
               f"![success vs steps]({image_prefix}success_vs_steps.png)",
               f"![success per suite]({image_prefix}success_by_suite.png)", ""]
     calls = (experiment or {}).get("calls", [])
@@ -692,6 +712,7 @@ def write_report(results_dir: str | Sequence[str], out_dir: str, *,
     os.makedirs(out_dir, exist_ok=True)
     plot_accuracy(summary, "wall_s", os.path.join(out_dir, "accuracy_vs_wall.png"))
     plot_accuracy(summary, "step", os.path.join(out_dir, "accuracy_vs_steps.png"))
+    plot_accuracy(summary, "samples", os.path.join(out_dir, "accuracy_vs_samples.png"))
     plot_success(summary, os.path.join(out_dir, "success_vs_steps.png"))
     plot_success_bars(summary, os.path.join(out_dir, "success_by_suite.png"))
     fileio.write_json(os.path.join(out_dir, "summary.json"), summary)

@@ -123,6 +123,10 @@ def test_report_numbers_on_handmade_runs(handmade):
     assert r["variants"]["oat"]["meets_goal"] is True          # 0.29 <= 1 / 2.5
     assert r["variants"]["patches"]["ratio"] == pytest.approx(1.0)
     assert r["variants"]["patches"]["meets_goal"] is False
+    # Samples to the target: the same crossing in steps, 10 + 0.3 / 0.4 * 10 = 17.5, x batch
+    # 4; patches reach their own final 0.8 at their last step, 40.
+    assert r["variants"]["oat"]["samples_to_target"] == pytest.approx(17.5 * 4)
+    assert r["variants"]["patches"]["samples_to_target"] == pytest.approx(40 * 4)
     # Per seed, each seed's own curve: s0 (wall 5, 10, ...) crosses 0.8 between (5 s, 0.6)
     # and (10 s, 0.9) at 5 + 0.2 / 0.3 * 5; s1 (10, 20, ...) between (10, 0.4) and (20, 0.9).
     per = r["variants"]["oat"]["ratio_per_seed"]
@@ -153,13 +157,13 @@ def test_report_numbers_on_handmade_runs(handmade):
     assert "| Method | visual tokens | batch | seeds | step | Spatial | Object | Average |" in md
     assert "| patches | 60 | 4 | 1 | 40 | 50.0 ± 5.0 | 40.0 ± 6.0 | 45.0 ± 3.9 |" in md
     assert "| oat | 16 | 4 | 2 | 20 | 50.0 ± 10.0 | 60.0 ± 10.0 | 55.0 ± 0.0 |" in md
-    assert (f"| {13.125:.1f} | {13.125 / 45:.3f} | {(5 + 0.2 / 0.3 * 5) / 45:.3f}-"
+    assert (f"| {13.125:.1f} | 70 | {13.125 / 45:.3f} | {(5 + 0.2 / 0.3 * 5) / 45:.3f}-"
             f"{18 / 45:.3f} | met |") in md
-    assert "| 45.0 | 1.000 | - | (baseline) |" in md
+    assert "| 45.0 | 160 | 1.000 | - | (baseline) |" in md
     assert report._per_seed({0: 0.25, 1: None, 2: 0.5}) == "0.250-0.500, 1 not reached"
     assert report._per_seed({0: None, 1: None}) == "2 not reached"
-    for png in ("accuracy_vs_wall.png", "accuracy_vs_steps.png", "success_vs_steps.png",
-                "success_by_suite.png"):
+    for png in ("accuracy_vs_wall.png", "accuracy_vs_steps.png", "accuracy_vs_samples.png",
+                "success_vs_steps.png", "success_by_suite.png"):
         assert (root / "report" / png).read_bytes()[:4] == b"\x89PNG"
     assert json.loads((root / "report" / "summary.json").read_text())["variants"] == [
         "patches", "oat"]
