@@ -9,9 +9,10 @@
 
 Resuming: re-running on a workdir with checkpoints continues from the newest one (or
 `train.resume_step`) with the same params, optimizer state, RNG and data position, so the
-per-step losses equal an uninterrupted run's. A checkpoint from a different config is refused
-(the error lists what differs); `resume=False` on a workdir with checkpoints is an error
-rather than an overwrite.
+per-step losses equal an uninterrupted run's. SIGINT / SIGTERM stop the loop after the step
+in flight with a checkpoint of it (`interrupt.py`). A checkpoint from a different config is
+refused (the error lists what differs); `resume=False` on a workdir with checkpoints is an
+error rather than an overwrite.
 
 Everything written to the workdir is written by process 0 only and atomically: the resolved
 `config.json`, `norm_stats.json`, `tokenizer.model`, `metrics.jsonl`, `tb/`, `curves.png`.
