@@ -133,6 +133,15 @@ def test_stop_request_holds_the_first_signal_and_lets_the_second_through():
         with pytest.raises(KeyboardInterrupt):
             signal.raise_signal(signal.SIGINT)
     assert {s: signal.getsignal(s) for s in interrupt.SIGNALS} == before
+    # An ignored signal stays ignored.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        with interrupt.StopRequest() as stop:
+            assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
+            signal.raise_signal(signal.SIGTERM)
+            assert not stop.requested
+    finally:
+        signal.signal(signal.SIGTERM, before[signal.SIGTERM])
     # Off the main thread (where Python delivers no signal) it leaves the handlers alone.
     def in_thread():
         with interrupt.StopRequest():

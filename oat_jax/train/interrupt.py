@@ -27,7 +27,8 @@ SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 class StopRequest:
     """Context manager: catches `signals` while open (main thread only; elsewhere a no-op,
-    since Python delivers signals to the main thread alone)."""
+    since Python delivers signals to the main thread alone). A signal the process ignores
+    stays ignored (`nohup ... &` starts a job with SIGINT ignored)."""
 
     def __init__(self, signals: tuple[int, ...] = SIGNALS):
         self.signals = signals
@@ -36,7 +37,8 @@ class StopRequest:
 
     def __enter__(self) -> StopRequest:
         if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._handle) for s in self.signals}
+            self._previous = {s: signal.signal(s, self._handle) for s in self.signals
+                              if signal.getsignal(s) is not signal.SIG_IGN}
         return self
 
     def __exit__(self, *exc) -> None:
