@@ -44,11 +44,12 @@ Definitions:
   smoothed seed-mean curve: the seed mean at the last step all its seeds logged); a
   variant's time = the first wall time where its seed-mean curve reaches the target, linearly
   interpolated between logged points; ratio = that time / the baseline's total training
-  wall time (the same curve's last point); samples to target = the step where the same
-  curve reaches it (interpolated alike) x the variant's batch. "per seed": the range of the same ratio from each
-  seed's own curve, against the same target and baseline time. Wall times compare on one
-  card only: a variant whose runs were evaluated on other device kinds than the baseline's
-  (records merged from two machines) gets no ratio, and the table says "other card".
+  wall time (the same curve's last point); samples to target = where the same curve against
+  samples (steps x the variant's batch) reaches it, interpolated alike. "per seed": the
+  range of the same ratio from each seed's own curve, against the same target and baseline
+  time. Wall times compare on one card only: a variant whose runs were evaluated on other
+  device kinds than the baseline's (records merged from two machines) gets no ratio, and
+  the table says "other card".
 - Pooled table (--pool_from_step=N): each variant's successes / episodes summed over its
   checkpoints from step N on that all its seeds evaluated, per suite and overall; the seed
   mean ± SE of the seeds' pooled rates; and the two-proportion z of the overall rate against
@@ -412,19 +413,22 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
         seed_curves[v] = {r.seed: smooth_curve(r.curve, smooth_logs)
                           for r in rs if len(r.curve["step"])}
         curves = list(seed_curves[v].values())
+        sps = [r.samples_per_s for r in rs if r.samples_per_s]
+        batch = _common([r.batch for r in rs])
+        training[v] = {"seeds": [r.seed for r in rs],
+                       "samples_per_s": float(np.mean(sps)) if sps else None,
+                       "visual_tokens": _common([r.visual_tokens for r in rs]),
+                       "batch": batch}
         if curves:
             m = mean_curve(curves)
+            if batch is not None:   # the samples axis: steps x batch (no batch, no axis)
+                m["samples"] = m["step"] * batch
             accuracy[v] = {k: (x.tolist() if isinstance(x, np.ndarray) else x)
                            for k, x in m.items()}
             accuracy[v]["final_accuracy"] = float(np.mean([c["accuracy"][-1] for c in curves]))
             accuracy[v]["final_wall_s"] = float(np.mean([c["wall_s"][-1] for c in curves]))
             accuracy[v]["final_step"] = int(min(c["step"][-1] for c in curves))
         success[v] = success_summary(rs, suites)
-        sps = [r.samples_per_s for r in rs if r.samples_per_s]
-        training[v] = {"seeds": [r.seed for r in rs],
-                       "samples_per_s": float(np.mean(sps)) if sps else None,
-                       "visual_tokens": _common([r.visual_tokens for r in rs]),
-                       "batch": _common([r.batch for r in rs])}
 
     ratio: dict[str, Any] = {"baseline": baseline, "goal_ratio": goal_ratio,
                              "smooth_logs": int(smooth_logs)}
@@ -439,11 +443,6 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
             t = time_to_reach(np.asarray(wall), np.asarray(acc), target)
             return t, None if t is None or total <= 0 else t / total
 
-        def samples_to_target(v: str, a: dict) -> float | None:
-            st = time_to_reach(np.asarray(a["step"], np.float64), np.asarray(a["accuracy"]),
-                               target)
-            batch = training[v]["batch"]
-            return None if st is None or batch is None else st * batch
 
         base_cards = devices_of(by_variant[baseline])
         for v, a in accuracy.items():
@@ -456,7 +455,9 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
             if other:   # seconds on another card are not the baseline's seconds
                 r, per_seed = None, {}
             ratio["variants"][v] = {"time_s": t, "ratio": r,
-                                    "samples_to_target": samples_to_target(v, a),
+                                    "samples_to_target": time_to_reach(
+                                        np.asarray(a["samples"]), np.asarray(a["accuracy"]),
+                                        target) if "samples" in a else None,
                                     "meets_goal": None if r is None else bool(r <= goal_ratio),
                                     "wall_s": a["wall_s"][-1], "ratio_per_seed": per_seed,
                                     "other_card": other}
@@ -494,14 +495,9 @@ def plot_accuracy(summary: dict, x: str, path: str) -> None:
     colors = _colors(summary["variants"])
     fig, ax = plt.subplots(figsize=(6.0, 4.0))
     for v, a in summary["accuracy"].items():
-        if x == "samples":   # steps x batch; a run with no known batch has no samples axis
-            batch = summary["training"][v]["batch"]
-            if batch is None:
-                continue
-            xs = np.asarray(a["step"], np.float64) * batch
-        else:
-            xs = np.asarray(a[x])
-        m, sd = (np.asarray(a[k]) for k in ("accuracy", "accuracy_std"))
+        if x not in a:   # a run with no known batch has no samples axis
+            continue
+        xs, m, sd = (np.asarray(a[k]) for k in (x, "accuracy", "accuracy_std"))
         ax.plot(xs, m, color=colors[v], lw=1.5, label=f"{v} ({a['n']} seed{'s' * (a['n'] > 1)})")
         if a["n"] > 1:
             ax.fill_between(xs, m - sd, m + sd, color=colors[v], alpha=0.2, lw=0)

@@ -43,6 +43,14 @@ def _per_step(workdir):
             for r in rows if "loss" in r}
 
 
+def _assert_same_weights(a, b):
+    """The two workdirs' final weights, bit for bit."""
+    import jax
+    va, _, _ = ckpt_lib.load_for_inference(a)
+    vb, _, _ = ckpt_lib.load_for_inference(b)
+    jax.tree.map(np.testing.assert_array_equal, va, vb)
+
+
 @pytest.mark.slow
 def test_tiny_vla_learns_and_leaves_a_usable_workdir(run):
     data, workdir, _ = run
@@ -92,10 +100,7 @@ def test_sigkill_then_resume_is_bit_exact(run, tmp_path):
     a, b = _per_step(ref), _per_step(cut)
     assert sorted(b) == list(range(1, STEPS + 1))
     assert a == b
-    va, _, _ = ckpt_lib.load_for_inference(ref)
-    vb, _, _ = ckpt_lib.load_for_inference(cut)
-    import jax
-    jax.tree.map(np.testing.assert_array_equal, va, vb)
+    _assert_same_weights(ref, cut)
 
 
 @pytest.mark.slow
@@ -116,10 +121,7 @@ def test_sigint_saves_the_step_it_stopped_at_and_resumes_bit_exact(run, tmp_path
     assert r.returncode == 0, r.stderr[-3000:]
     assert _per_step(ref) == _per_step(cut)
     assert ckpt_lib.Checkpointer(cut).steps() == [40, 80]   # keep=2; step 11 is gone
-    va, _, _ = ckpt_lib.load_for_inference(ref)
-    vb, _, _ = ckpt_lib.load_for_inference(cut)
-    import jax
-    jax.tree.map(np.testing.assert_array_equal, va, vb)
+    _assert_same_weights(ref, cut)
 
 
 def test_stop_request_holds_the_first_signal_and_lets_the_second_through():

@@ -173,9 +173,10 @@ def tiny_config(data_dir: str, **train):
 
 
 # A training run in a subprocess (what a user's `python train.py` does), optionally sent
-# `kill_signal` (SIGKILL: no cleanup; SIGINT / SIGTERM: what Ctrl-C, a driver's deadline or a
-# scheduler's preemption sends) when it is about to log step `kill_at`. The persistent compilation cache
-# makes every run after the first skip XLA compilation (same config -> same programs).
+# `kill_signal` when it is about to log step `kill_at` (SIGKILL: mid-run, no cleanup, no
+# flush; SIGINT / SIGTERM: what Ctrl-C, a driver's deadline or a scheduler's preemption
+# sends). The persistent compilation cache makes every run after the first skip XLA
+# compilation (same config -> same programs).
 RUNNER = """
 import os, signal, sys
 sys.path.insert(0, __TESTS__)
@@ -185,7 +186,7 @@ data, workdir, steps, kill_at, stage, plot, ckpt_every, sig = sys.argv[1:9]
 if int(kill_at):
     write = metrics.MetricWriter.write
     def write_then_die(self, step, scalars):
-        if step == int(kill_at):   # SIGKILL: mid-run, no cleanup, no flush
+        if step == int(kill_at):
             os.kill(os.getpid(), getattr(signal, "SIG" + sig))
         write(self, step, scalars)
     metrics.MetricWriter.write = write_then_die
