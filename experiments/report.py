@@ -14,6 +14,8 @@ Reads `<results>/results.jsonl` (one row per run and checkpoint step) and each r
   accuracy_vs_samples.png  the same against training samples (steps x batch: variants of
                          other batch sizes compare per sample here)
   success_vs_steps.png   eval success against steps, one panel per suite + the average
+  success_vs_wall.png    the same against training wall time (the paper's Figure 4 pairs
+                         the two), success_vs_samples.png against samples
   success_by_suite.png   the table's success per suite and on average, one bar per variant
                          with its SE (ablations evaluated at one checkpoint read best here)
   summary.json           every number below
@@ -50,6 +52,11 @@ Definitions:
   time. Wall times compare on one card only: a variant whose runs were evaluated on other
   device kinds than the baseline's (records merged from two machines) gets no ratio, and
   the table says "other card".
+- Success to the baseline's (the paper's "success against steps and time"): target = the
+  baseline's table average (its last checkpoint all seeds evaluated); a variant's first
+  checkpoint whose seed-mean average success is >= the target, with the seeds' mean
+  training wall time there and its samples (step x batch), and their ratios to the
+  baseline's at its last checkpoint. Checkpoints are sparse: each number is an upper bound.
 - Pooled table (--pool_from_step=N): each variant's successes / episodes summed over its
   checkpoints from step N on that all its seeds evaluated, per suite and overall; the seed
   mean ± SE of the seeds' pooled rates; and the two-proportion z of the overall rate against
@@ -326,15 +333,34 @@ def common_steps(runs: Sequence[RunData]) -> list[int]:
     return sorted(set.intersection(*(set(r.evals) for r in runs))) if runs else []
 
 
+def wall_at(curve: dict[str, np.ndarray], step: int) -> float | None:
+    """A run's training wall time at `step`: its curve (`training_curve`) interpolated from
+    (0, 0 s); None past its last logged step (a run evaluated beyond its logs)."""
+    if not len(curve["step"]) or step > curve["step"][-1]:
+        return None
+    return float(np.interp(step, np.concatenate([[0], curve["step"]]),
+                           np.concatenate([[0.0], curve["wall_s"]])))
+
+
+def _seed_mean_wall(runs: Sequence[RunData], step: int) -> float | None:
+    walls = [wall_at(r.curve, step) for r in runs]
+    return None if any(w is None for w in walls) else float(np.mean(walls))
+
+
 def success_summary(runs: Sequence[RunData], suites: Sequence[str]) -> dict:
-    """One variant's table row (its last step evaluated for every seed) and curves."""
+    """One variant's table row (its last step evaluated for every seed) and curves. Each
+    curve point has its step, the seeds' mean training wall time there (None where a seed
+    did not log that far) and its samples (step x batch; None without a common batch)."""
     steps = common_steps(runs)
+    batch = _common([r.batch for r in runs])
     curves = {}
     for s in list(suites) + [AVERAGE]:
         pts = [(step, _suite_stats([r.evals[step] for r in runs], s)) for step in steps]
         pts = [(step, v) for step, v in pts if v is not None]
         curves[s] = {"step": [p[0] for p in pts], "mean": [p[1][0] for p in pts],
-                     "se": [p[1][1] for p in pts]}
+                     "se": [p[1][1] for p in pts],
+                     "wall_s": [_seed_mean_wall(runs, p[0]) for p in pts],
+                     "samples": [None if batch is None else p[0] * batch for p in pts]}
     if not steps:
         return {"step": None, "seeds": len(runs), "table": {}, "curves": curves}
     final = steps[-1]
@@ -389,6 +415,46 @@ def pooled_summary(by_variant: Mapping[str, Sequence[RunData]], suites: Sequence
         x["z_vs_reference"] = None if v == reference or ref is None or mine is None else \
             two_proportion_z(mine["successes"], mine["episodes"], ref["successes"],
                              ref["episodes"])
+    return out
+
+
+def success_to_baseline(success: Mapping[str, dict], by_variant: Mapping[str, Sequence[RunData]],
+                        baseline: str) -> dict:
+    """Where each variant's average success first reaches the baseline's final one (the
+    table's average at the baseline's last step): the first evaluated step at or above it,
+    that step's training wall time and samples, and their ratios to the baseline's last
+    step, wall time there and samples. Evals are sparse, so each is an upper bound: the
+    crossing lies at or before that checkpoint. No wall ratio across cards (as for accuracy)."""
+    out: dict[str, Any] = {"baseline": baseline}
+    base = success.get(baseline)
+    if not base or base["step"] is None or AVERAGE not in base["table"]:
+        return out
+    b_step = base["step"]
+    b_wall = _seed_mean_wall(by_variant[baseline], b_step)
+    b_batch = _common([r.batch for r in by_variant[baseline]])
+    b_samples = None if b_batch is None else b_step * b_batch
+    target = base["table"][AVERAGE]["mean"]
+    out.update(target=target, baseline_step=b_step, baseline_wall_s=b_wall,
+               baseline_samples=b_samples, variants={})
+    base_cards = devices_of(by_variant[baseline])
+
+    def ratio(x, ref):
+        return None if x is None or not ref else x / ref
+
+    for v, succ in success.items():
+        c = succ["curves"].get(AVERAGE) or {"step": [], "mean": []}
+        hit = next((i for i, m in enumerate(c["mean"]) if m >= target), None)
+        if hit is None:
+            out["variants"][v] = {"step": None, "evaluated_steps": list(c["step"])}
+            continue
+        step, wall, samples = c["step"][hit], c["wall_s"][hit], c["samples"][hit]
+        cards = devices_of(by_variant[v])
+        other = sorted(cards - base_cards) if cards and base_cards else []
+        out["variants"][v] = {"step": step, "wall_s": wall, "samples": samples,
+                              "success": c["mean"][hit], "step_ratio": ratio(step, b_step),
+                              "wall_ratio": None if other else ratio(wall, b_wall),
+                              "samples_ratio": ratio(samples, b_samples),
+                              "evaluated_steps": list(c["step"]), "other_card": other}
     return out
 
 
@@ -461,12 +527,14 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
                                     "meets_goal": None if r is None else bool(r <= goal_ratio),
                                     "wall_s": a["wall_s"][-1], "ratio_per_seed": per_seed,
                                     "other_card": other}
+    success_ratio = success_to_baseline(success, by_variant, baseline)
     devices = sorted(devices_of(runs.values()))
     evals = [e.get("eval") for r in runs.values() for e in r.evals.values() if e.get("eval")]
     pooled = None if pool_from_step is None else \
         pooled_summary(by_variant, suites, pool_from_step, pool_against)
     return {"variants": variants, "suites": suites, "accuracy": accuracy, "success": success,
-            "pooled": pooled, "training": training, "time_to_baseline": ratio, "devices": devices,
+            "pooled": pooled, "training": training, "time_to_baseline": ratio,
+            "success_to_baseline": success_ratio, "devices": devices,
             "eval": evals[0] if evals else None,
             "runs": {n: {"variant": r.variant, "seed": r.seed,
                          "steps_logged": int(r.curve["step"][-1]) if len(r.curve["step"]) else 0,
@@ -517,25 +585,36 @@ def plot_accuracy(summary: dict, x: str, path: str) -> None:
     _save(fig, path)
 
 
-def plot_success(summary: dict, path: str) -> None:
+def plot_success(summary: dict, x: str, path: str) -> None:
+    """Eval success against x ('step', 'wall_s' or 'samples'), one panel per suite + the
+    average; points without an x value (no logs that far, no common batch) are left out."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     panels = list(summary["suites"]) + [AVERAGE]
     colors = _colors(summary["variants"])
+    target = summary.get("success_to_baseline", {}).get("target")
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.2), squeeze=False)
     for ax, s in zip(axes[0], panels):
         for v, succ in summary["success"].items():
             c = succ["curves"].get(s)
             if not c or not c["step"]:
                 continue
-            st, m, se = (np.asarray(c[k], np.float64) for k in ("step", "mean", "se"))
-            ax.errorbar(st, m, yerr=se, color=colors[v], marker="o", ms=3, lw=1.3, capsize=2,
-                        label=v)
+            keep = [i for i, xi in enumerate(c[x]) if xi is not None]
+            if not keep:
+                continue
+            xs, m, se = (np.asarray([c[k][i] for i in keep], np.float64)
+                         for k in (x, "mean", "se"))
+            ax.errorbar(xs, m, yerr=np.nan_to_num(se), color=colors[v], marker="o", ms=3,
+                        lw=1.3, capsize=2, label=v)
+        if s == AVERAGE and target is not None:
+            ax.axhline(target, color="gray", ls="--", lw=0.8,
+                       label=f"{summary['success_to_baseline']['baseline']} final")
         ax.set_title(s)
-        ax.set_xlabel("step")
-        ax.set_ylim(-0.02, 1.02)
+        ax.set_xlabel({"wall_s": "training wall time (s)", "step": "step",
+                       "samples": "training samples"}[x])
+        ax.set_ylim(bottom=-0.02)   # the top follows the data: rates here are often < 0.3
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("success rate")
     if axes[0][-1].get_legend_handles_labels()[0]:
@@ -590,6 +669,32 @@ def _per_seed(ratios: Mapping[int, float | None]) -> str:
     cell = f"{min(got):.3f}-{max(got):.3f}" if got else ""
     missing = len(ratios) - len(got)
     return cell + (f"{', ' if cell else ''}{missing} not reached" if missing else "")
+
+
+def _success_ratio_markdown(summary: dict) -> list[str]:
+    r = summary.get("success_to_baseline") or {}
+    if "target" not in r:
+        return []
+    b = r["baseline"]
+    lines = ["", f"First checkpoint at or above `{b}`'s final average success "
+             f"({100 * r['target']:.1f} % at step {r['baseline_step']}, after "
+             f"{_fmt(r['baseline_wall_s'], '.1f')} s of training): evals are sparse, so each "
+             "is an upper bound on where the curve crosses it:", "",
+             "| Method | step | training wall (s) | samples | success (%) | steps ratio | "
+             "wall ratio | samples ratio |", "|---|---|---|---|---|---|---|---|"]
+    for v, x in r["variants"].items():
+        if x["step"] is None:
+            lines.append(f"| {v} | not reached (evaluated at "
+                         f"{', '.join(map(str, x['evaluated_steps'])) or 'no step'}) "
+                         "| - | - | - | - | - | - |")
+            continue
+        wall = ("other card" if x["other_card"] else "-") if x["wall_ratio"] is None \
+            else f"{x['wall_ratio']:.3f}"
+        lines.append(f"| {v} | {x['step']} | {_fmt(x['wall_s'], '.1f')} | "
+                     f"{_fmt(x['samples'], ',d')} | {100 * x['success']:.1f} | "
+                     f"{_fmt(x['step_ratio'], '.3f')} | {wall} | "
+                     f"{_fmt(x['samples_ratio'], '.3f')} |")
+    return lines
 
 
 def _pooled_markdown(summary: dict) -> list[str]:
@@ -681,11 +786,14 @@ def markdown(summary: dict, experiment: dict | None, image_prefix: str = "") -> 
                          f"{goal} |")
     else:
         lines.append(f"No `{r['baseline']}` run: no wall-time ratio.")
+    lines += _success_ratio_markdown(summary)
     lines += _pooled_markdown(summary)
     lines += ["", f"![action-token accuracy vs wall time]({image_prefix}accuracy_vs_wall.png)",
               f"![action-token accuracy vs steps]({image_prefix}accuracy_vs_steps.png)",
               f"![action-token accuracy vs samples]({image_prefix}accuracy_vs_samples.png)",
               f"![success vs steps]({image_prefix}success_vs_steps.png)",
+              f"![success vs wall time]({image_prefix}success_vs_wall.png)",
+              f"![success vs samples]({image_prefix}success_vs_samples.png)",
               f"![success per suite]({image_prefix}success_by_suite.png)", ""]
     calls = (experiment or {}).get("calls", [])
     if calls:
@@ -709,7 +817,9 @@ def write_report(results_dir: str | Sequence[str], out_dir: str, *,
     plot_accuracy(summary, "wall_s", os.path.join(out_dir, "accuracy_vs_wall.png"))
     plot_accuracy(summary, "step", os.path.join(out_dir, "accuracy_vs_steps.png"))
     plot_accuracy(summary, "samples", os.path.join(out_dir, "accuracy_vs_samples.png"))
-    plot_success(summary, os.path.join(out_dir, "success_vs_steps.png"))
+    plot_success(summary, "step", os.path.join(out_dir, "success_vs_steps.png"))
+    plot_success(summary, "wall_s", os.path.join(out_dir, "success_vs_wall.png"))
+    plot_success(summary, "samples", os.path.join(out_dir, "success_vs_samples.png"))
     plot_success_bars(summary, os.path.join(out_dir, "success_by_suite.png"))
     fileio.write_json(os.path.join(out_dir, "summary.json"), summary)
     fileio.write_text(os.path.join(out_dir, "results.md"),

@@ -169,6 +169,50 @@ def test_report_numbers_on_handmade_runs(handmade):
         "patches", "oat"]
 
 
+def test_report_success_against_wall_time_and_the_baselines_final_success(handmade):
+    root, rows = handmade
+    s = report.write_report(str(root), str(root / "report"), smooth_logs=1)
+    curve = report.training_curve(report.read_jsonl(str(root / "runs/patches-s0/metrics.jsonl")))
+    # wall 10, 15, 25, 45 s at steps 10-40 (the fixture); from (0, 0 s) linearly
+    assert report.wall_at(curve, 5) == pytest.approx(5.0)
+    assert report.wall_at(curve, 35) == pytest.approx(35.0)
+    assert report.wall_at(curve, 41) is None                  # past its logs
+    pc = s["success"]["patches"]["curves"]["average"]
+    assert pc["wall_s"] == [pytest.approx(15.0), pytest.approx(45.0)]
+    assert pc["samples"] == [20 * 4, 40 * 4]
+    # oat's seeds at step 20: s0 logged 10 steps at 2 steps/s twice (10 s), s1 at 1 (20 s)
+    assert s["success"]["oat"]["curves"]["average"]["wall_s"] == [pytest.approx(15.0)]
+
+    # Target: patches' 0.45 at step 40 after 45 s. Oat's average at step 20 (both seeds
+    # 0.55) reaches it there; patches' 0.25 at 20 does not, its 0.45 at 40 does.
+    r = s["success_to_baseline"]
+    assert (r["target"], r["baseline_step"], r["baseline_samples"]) == (
+        pytest.approx(0.45), 40, 160)
+    assert r["baseline_wall_s"] == pytest.approx(45.0)
+    oat = r["variants"]["oat"]
+    assert (oat["step"], oat["samples"]) == (20, 80)
+    assert oat["wall_s"] == pytest.approx(15.0)
+    assert oat["step_ratio"] == pytest.approx(0.5)
+    assert oat["wall_ratio"] == pytest.approx(15.0 / 45.0)
+    assert oat["samples_ratio"] == pytest.approx(0.5)
+    assert r["variants"]["patches"]["step"] == 40
+    assert r["variants"]["patches"]["wall_ratio"] == pytest.approx(1.0)
+    md = (root / "report" / "results.md").read_text()
+    assert "(45.0 % at step 40, after 45.0 s of training)" in md
+    assert f"| oat | 20 | 15.0 | 80 | 55.0 | 0.500 | {15 / 45:.3f} | 0.500 |" in md
+    for png in ("success_vs_wall.png", "success_vs_samples.png"):
+        assert (root / "report" / png).read_bytes()[:4] == b"\x89PNG"
+
+    # A variant below the target at every checkpoint: not reached, with its steps.
+    low = [dict(x, overall=dict(x["overall"], success_rate=0.1)) if x["variant"] == "oat"
+           else x for x in rows]
+    _write_jsonl(str(root / "results.jsonl"), low)
+    s = report.write_report(str(root), str(root / "low"), smooth_logs=1)
+    assert s["success_to_baseline"]["variants"]["oat"] == {"step": None,
+                                                          "evaluated_steps": [20]}
+    assert "| oat | not reached (evaluated at 20) |" in (root / "low" / "results.md").read_text()
+
+
 def test_report_pools_episodes_from_a_step_on(tmp_path):
     def row(run, variant, seed, step, spatial, goal):   # (successes, episodes) per suite
         def entry(k, n):
