@@ -54,9 +54,12 @@
 # `EVERY=6000 VARIANTS=batch3x RUNS=runs/b3 STAGES=claims ... 470` (dataset 81 s, init
 # 6.4 s, compile 34.7 s, 5,850 steps in 309 s at 3,648 samples/s, then the deadline; no
 # checkpoint then: since fixed, a stopped train.py now checkpoints its step).
-# Next: the same command twice (the second resumes, trains the last steps and evaluates,
-# ~150 s); on an H100 with `EVERY=2000 ... 560` twice its record merges with session 36's
-# H100 baseline for a measured wall-time ratio.
+# Session 42 (one H100, no failed start): `EVERY=2000 VARIANTS=batch3x RUNS=runs/b3
+# STAGES=claims ... 560` (dataset 77 s, training 452 s at 3,171 samples/s; eval skipped by
+# the budget), the same with `... 400` (evals 122 s), `EVERY=6000 VARIANTS=single SEEDS=1
+# RUNS=runs/abl_single ... 420` then `... 200` (training 313 s, eval 72 s), `EVERY=6000
+# VARIANTS=slots15 SEEDS=1 RUNS=runs/abl_slots ... 560` (295 s): 1,418 s held.
+# Left: seed 1 of batch3x and grid5, each ~400 s with its eval on a warm machine.
 #
 #   [CONFIG=configs/sim_256.py STEPS=6000 EVERY=2000 VARIANTS=oat,patches SEEDS=0] \
 #   [DATA_DIR=data/sim20 DEMOS=20 SUITES=spatial,object,goal,long EPISODES=5 WARMUP=] \

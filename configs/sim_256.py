@@ -26,6 +26,9 @@ step 6000 over the four suites' 40 tasks x 5 episodes 5.3 ± 1.4 % (patches) and
 (oat), 3 seeds each, seeds spreading 2.5-7.0 % (patches) and 5.5-8.5 % (oat); long ~0 %.
 The ablations (`:single` etc., one H200, seed 0, session 37): single 0 %, objects_only
 13.0 %, attnpool 9.0 %, grid5 14.5 %; training accuracy 0.578 for single, 0.622-0.623 else.
+`:batch3x` (oat at batch 192, one H100, session 42): 3,126 samples/s, the same 0.39 accuracy
+ratio, success 9.0 / 14.0 / 18.5 % at steps 2000 / 4000 / 6000 (the baseline's final 6.8 %
+passed at step 2000, after 119 s of training against its 371 s).
 The helpers for `data.masks='dataset'` must mask the same 16x16 grid
 (`configs/objects_sim.py:grid16`).
 """
