@@ -95,6 +95,7 @@ MULTI_GOAL_SUITES = ("long",)   # two goals per task: the table adds the subgoal
 VARIANT_ORDER = ("patches", "single", "objects_only", "attnpool", "oat", "grid5", "slots15",
                  "batch3x")
 AVERAGE = "average"
+AXIS_LABELS = {"wall_s": "training wall time (s)", "step": "step", "samples": "training samples"}
 
 
 # ============================================================================ inputs
@@ -155,6 +156,13 @@ def devices_of(runs: Iterable[RunData]) -> frozenset[str]:
     machine)."""
     return frozenset(e["timing"]["device_kind"] for r in runs for e in r.evals.values()
                      if "device_kind" in e.get("timing", {}))
+
+
+def other_cards(runs: Iterable[RunData], baseline_runs: Iterable[RunData]) -> list[str]:
+    """Device kinds of `runs` the baseline's runs did not use ([] where either is unknown):
+    wall times compare only where this is empty."""
+    cards, base = devices_of(runs), devices_of(baseline_runs)
+    return sorted(cards - base) if cards and base else []
 
 
 def _split_name(name: str) -> tuple[str, int]:
@@ -429,14 +437,11 @@ def success_to_baseline(success: Mapping[str, dict], by_variant: Mapping[str, Se
     base = success.get(baseline)
     if not base or base["step"] is None or AVERAGE not in base["table"]:
         return out
-    b_step = base["step"]
-    b_wall = _seed_mean_wall(by_variant[baseline], b_step)
-    b_batch = _common([r.batch for r in by_variant[baseline]])
-    b_samples = None if b_batch is None else b_step * b_batch
+    b = base["curves"][AVERAGE]   # its last point is the table's step
+    b_step, b_wall, b_samples = b["step"][-1], b["wall_s"][-1], b["samples"][-1]
     target = base["table"][AVERAGE]["mean"]
     out.update(target=target, baseline_step=b_step, baseline_wall_s=b_wall,
                baseline_samples=b_samples, variants={})
-    base_cards = devices_of(by_variant[baseline])
 
     def ratio(x, ref):
         return None if x is None or not ref else x / ref
@@ -448,8 +453,7 @@ def success_to_baseline(success: Mapping[str, dict], by_variant: Mapping[str, Se
             out["variants"][v] = {"step": None, "evaluated_steps": list(c["step"])}
             continue
         step, wall, samples = c["step"][hit], c["wall_s"][hit], c["samples"][hit]
-        cards = devices_of(by_variant[v])
-        other = sorted(cards - base_cards) if cards and base_cards else []
+        other = other_cards(by_variant[v], by_variant[baseline])
         out["variants"][v] = {"step": step, "wall_s": wall, "samples": samples,
                               "success": c["mean"][hit], "step_ratio": ratio(step, b_step),
                               "wall_ratio": None if other else ratio(wall, b_wall),
@@ -509,15 +513,12 @@ def summarize(runs: dict[str, RunData], baseline: str = "patches",
             t = time_to_reach(np.asarray(wall), np.asarray(acc), target)
             return t, None if t is None or total <= 0 else t / total
 
-
-        base_cards = devices_of(by_variant[baseline])
         for v, a in accuracy.items():
             t, r = time_and_ratio(a["wall_s"], a["accuracy"])
             # each seed's own curve against the same target and baseline time: the spread
             per_seed = {seed: time_and_ratio(c["wall_s"], c["accuracy"])[1]
                         for seed, c in seed_curves[v].items()}
-            cards = devices_of(by_variant[v])
-            other = sorted(cards - base_cards) if cards and base_cards else []
+            other = other_cards(by_variant[v], by_variant[baseline])
             if other:   # seconds on another card are not the baseline's seconds
                 r, per_seed = None, {}
             ratio["variants"][v] = {"time_s": t, "ratio": r,
@@ -573,8 +574,7 @@ def plot_accuracy(summary: dict, x: str, path: str) -> None:
     if "target_accuracy" in r:
         ax.axhline(r["target_accuracy"], color="gray", ls="--", lw=0.8,
                    label=f"{r['baseline']} final ({r['target_accuracy']:.3f})")
-    ax.set_xlabel({"wall_s": "training wall time (s)", "step": "step",
-                   "samples": "training samples"}[x])
+    ax.set_xlabel(AXIS_LABELS[x])
     k = r["smooth_logs"]
     ax.set_ylabel("action-token accuracy (train)" if k == 1
                   else f"action-token accuracy (train, mean of {k} logs)")
@@ -612,8 +612,7 @@ def plot_success(summary: dict, x: str, path: str) -> None:
             ax.axhline(target, color="gray", ls="--", lw=0.8,
                        label=f"{summary['success_to_baseline']['baseline']} final")
         ax.set_title(s)
-        ax.set_xlabel({"wall_s": "training wall time (s)", "step": "step",
-                       "samples": "training samples"}[x])
+        ax.set_xlabel(AXIS_LABELS[x])
         ax.set_ylim(bottom=-0.02)   # the top follows the data: rates here are often < 0.3
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("success rate")
