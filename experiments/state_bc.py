@@ -115,6 +115,24 @@ class Demos:
             pick(self.phase),
         )
 
+    def drop_phases(self, names: Sequence[str]) -> Demos:
+        """The episodes with the steps taken in the expert phases `names` removed, as a
+        no-op filter removes pauses: the states before and after a removed step then
+        pair with the actions that follow it."""
+        if not names:
+            return self
+        if self.phase is None:
+            raise ValueError("--drop_phases needs demos with expert phase records (--collect)")
+        bad = [n for n in names if n not in PHASE_NAMES]
+        if bad:
+            raise ValueError(f"--drop_phases: unknown phases {bad}; expected some of {PHASE_NAMES}")
+        ids = [PHASE_NAMES.index(n) for n in names]
+        keep = [~np.isin(ph[:, 0], ids) for ph in self.phase]
+        cut = lambda xs: [x[k] for x, k in zip(xs, keep)]
+        return Demos(
+            self.task_ids, cut(self.qpos), cut(self.qvel), cut(self.actions), cut(self.phase)
+        )
+
     def save(self, path: str) -> None:
         arrays = {
             "task_ids": self.task_ids,
@@ -602,6 +620,7 @@ RUN_KEYS = (
     "demos_per_task",
     "expert",
     "seed",
+    "drop_phases",
 )
 
 
@@ -629,7 +648,7 @@ def apply_variant(args: argparse.Namespace, kv: dict[str, str]) -> argparse.Name
         cur = getattr(args, k)
         if isinstance(cur, bool):
             setattr(new, k, v.lower() in ("1", "true", "yes"))
-        elif k == "features":
+        elif k in ("features", "drop_phases"):
             setattr(new, k, v.replace("+", ","))
         else:
             setattr(new, k, type(cur)(v))
@@ -708,6 +727,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", default="state,task", help=f"groups of {GROUPS}")
     p.add_argument("--history", type=int, default=0, help="previous actions as input")
     p.add_argument("--binarize_gripper", type=int, default=0)
+    p.add_argument(
+        "--drop_phases", default="", help="expert phases whose steps training skips (start,...)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes_per_task", type=int, default=10)
     p.add_argument("--eval_batch", type=int, default=400)
@@ -791,7 +813,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         if "phase" in a.features.split(",") and full.phase is None:
             raise ValueError("--features=phase needs demos with expert phase records (--collect)")
         per = a.demos_per_task or n_train
-        demos = full.take(per)
+        demos = full.take(per).drop_phases([p for p in a.drop_phases.split(",") if p])
         val = full.rest(n_train)
         collect_s = time.time() - t0
         arrays = training_arrays(demos)

@@ -129,6 +129,38 @@ def test_recorded_observations_match_their_states(dataset):
 
 
 @pytest.mark.slow
+def test_the_start_pause_is_not_recorded(dataset):
+    """Demo 0 is the expert's own rollout from its episode key (attempt 0) with the steps
+    it took in its start pause (`expert.START`) left out: the same actions and states."""
+    from oat_jax.sim import expert
+
+    out, _ = dataset
+    tf = hdf5.TaskFile(_task_file(out))
+    env, reset_fn, _ = gen._simulator(RES, 10.0)
+    tid = np.array([tasks.task_id(TASK)], np.int32)
+    keys = gen.episode_keys(gen.task_key(0, TASK)[None], np.zeros(1, np.uint32))
+    s, e, run_keys = reset_fn(keys, tid)
+    act = jax.jit(jax.vmap(gen._act_own_key))
+    step = jax.jit(env.step)
+    phases, actions, states = [], [], []
+    for t in range(int(env.horizon[tid[0]])):
+        if bool(s.done[0]):
+            break
+        phases.append(int(e.phase[0]))
+        states.append(np.concatenate([s.data.qpos[0], s.data.qvel[0]]))
+        e, a = act(e, s, jax.vmap(jax.random.fold_in, in_axes=(0, None))(run_keys, np.uint32(t)))
+        a = jax.numpy.clip(a, -1.0, 1.0)
+        actions.append(np.asarray(a[0]))
+        s = step(s, a)
+    moving = np.array(phases) != expert.START
+    assert phases[0] == expert.START and moving.any()  # the pause lasts at least one step
+    # float32 physics stepped one call at a time drifts from the generator's scan by ~1e-4;
+    # a record shifted by one step would differ by a step's motion (~1e-2)
+    np.testing.assert_allclose(tf.read(0, hdf5.ACTIONS), np.array(actions)[moving], atol=2e-3)
+    np.testing.assert_allclose(tf.read(0, hdf5.STATES), np.array(states)[moving], atol=2e-3)
+
+
+@pytest.mark.slow
 def test_rerun_keeps_existing_files(dataset, capsys):
     out, _ = dataset
     path = _task_file(out)

@@ -136,6 +136,15 @@ def test_an_old_dataset_info_compares_by_its_top_level_keys(tmp_path):
         json.dump(
             {"resolution": 32, "seed": 0, "demos_per_task": 2, "tasks": {n: {} for n in TASKS}}, f
         )
-    with pytest.raises(DataError, match=r": seed: 0 recorded vs 3 asked; use"):
+    with pytest.raises(DataError, match=r": seed: 0 recorded vs 3 asked; start_pause"):
         gen.check_settings(out, gen.generator_settings(**KW))
+    # a folder from before the start pause was dropped recorded it: its data differs
+    with pytest.raises(
+        DataError, match=r": start_pause: 'recorded' recorded vs 'dropped' asked; use"
+    ):
+        gen.check_settings(out, gen.generator_settings(**{**KW, "seed": 0}))
+    with open(os.path.join(out, hdf5.DATASET_INFO)) as f:
+        info = json.load(f)
+    with open(os.path.join(out, hdf5.DATASET_INFO), "w") as f:
+        json.dump({**info, "start_pause": "dropped"}, f)
     gen.check_settings(out, gen.generator_settings(**{**KW, "seed": 0}))

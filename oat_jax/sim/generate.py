@@ -13,7 +13,8 @@ needs, scaled by its success rate so far) run the scripted expert (`sim.expert`)
 (`sim.render`) in the same jit (and, with `wrist`, the gripper's eye-in-hand camera,
 `scene.WRIST_CAMERA_NAME`, at the same resolution), so the host only receives finished
 frames. Observations are recorded before each action, LIBERO style: demo length T = number
-of actions, obs[t] is what the expert saw when it chose actions[t]. Only successful episodes
+of actions, obs[t] is what the expert saw when it chose actions[t]; the expert's start pause
+is left out (`START_PAUSE`). Only successful episodes
 are kept; a task is topped up until it has `demos_per_task` of them or has used
 `max_attempts * demos_per_task` episodes.
 
@@ -83,10 +84,17 @@ DATA_SETTINGS = (
     "control_hz",
     "seeding",
     "wrist",
+    "start_pause",
 )
 # Settings added after datasets were recorded without them: a folder that lacks one was
-# generated with this value (so it stays valid for calls that keep the default).
-SETTING_DEFAULTS = {"wrist": False}
+# generated with this value (so it stays valid for calls that keep the default, and is
+# refused by calls that do not).
+SETTING_DEFAULTS = {"wrist": False, "start_pause": "recorded"}
+# The expert waits a random 0-4 steps before it moves (`expert.START`). Those steps are not
+# recorded, as OpenVLA's LIBERO regeneration drops no-op steps: at the initial state the
+# demos would otherwise mostly say "stay", and a policy that re-plans every step stalls there
+# (a policy on true state: 9 % success with the pause recorded, 49 % without it).
+START_PAUSE = "dropped"
 _MISSING = object()
 _PAD_ATTEMPT = 0xFFFFFFFF  # the attempt index of padding envs (their result is dropped)
 _FRAME_KEYS = (
@@ -140,8 +148,9 @@ def make_chunk_fn(
     run_keys: (B,) per-episode keys; the expert's noise at control step t of env b is drawn
     from fold_in(run_keys[b], t), so it depends on the episode alone, not on its batch.
     frames: schema key -> (steps, B, ...) array of the observations *before* each step and
-    the action taken, plus "live" (steps, B) bool: the env was not done before that step (the
-    frame belongs to the episode). wrist_renderer: also record `hdf5.EYE_IN_HAND_RGB` from it.
+    the action taken, plus "live" (steps, B) bool: the frame belongs to the episode's record
+    (the env was not done before that step, and the expert was not in its start pause,
+    `START_PAUSE`). wrist_renderer: also record `hdf5.EYE_IN_HAND_RGB` from it.
     """
     info = env.info
     # Segmentation labels per geom id, with -1 (background) at index 0.
@@ -152,6 +161,7 @@ def make_chunk_fn(
     def step(carry, t):
         s, e, run_keys = carry
         rgb, geom_id, _ = render_lib.render_batch(renderer, s.data)
+        paused = e.phase == expert_lib.START  # the phase this step's action comes from
         e, action = act(e, s, jax.vmap(jax.random.fold_in, in_axes=(0, None))(run_keys, t))
         action = jnp.clip(action, -1.0, 1.0)
         frame = {
@@ -164,7 +174,7 @@ def make_chunk_fn(
             hdf5.GRIPPER_STATES: s.gripper_state.astype(jnp.float32),
             hdf5.STATES: jnp.concatenate([s.data.qpos, s.data.qvel], -1).astype(jnp.float32),
             hdf5.ACTIONS: action.astype(jnp.float32),
-            "live": ~s.done,
+            "live": ~s.done & ~paused,
         }
         if wrist_renderer is not None:
             frame[hdf5.EYE_IN_HAND_RGB] = render_lib.render_batch(wrist_renderer, s.data)[0]
@@ -225,10 +235,9 @@ def rollout_batch(
     for i in range(math.ceil(max_steps / CHUNK_STEPS)):
         s, e, frames = chunk_fn(s, e, run_keys, jnp.uint32(i * CHUNK_STEPS))
         frames = jax.device_get(frames)
-        live = frames.pop("live")  # (steps, B); live steps form a prefix per env
-        n_live = live.sum(0)
-        for j in np.flatnonzero(n_live):
-            parts[j].append({k: v[: n_live[j], j] for k, v in frames.items()})
+        live = frames.pop("live")  # (steps, B): one contiguous run per env (pause, episode)
+        for j in np.flatnonzero(live.any(0)):
+            parts[j].append({k: v[live[:, j], j] for k, v in frames.items()})
         if bool(jax.device_get(s.done).all()):
             break
     success = np.asarray(jax.device_get(s.success), bool)
@@ -432,6 +441,7 @@ def generator_settings(**kwargs: Any) -> dict:
         "batch_size": int(a["batch_size"]),
         "videos": bool(a["videos"]),
         "wrist": bool(a["wrist"]),
+        "start_pause": START_PAUSE,
     }
 
 
