@@ -7,12 +7,14 @@
 
 A small MLP maps the simulator state (qpos, qvel, task one-hot, optionally the last
 `--history` executed actions and the episode time) to a chunk of `--chunk` future actions,
-trained with L1 (or L2) on normalised actions. It is evaluated in closed loop with the
-project's own rollout (`oat_jax.evaluate.run_episodes`: the fixed eval init states, each
-task's horizon, `env.step`'s clipping) by a state agent that renders nothing: it queries the
-MLP every `--execute` steps and plays the chunk's actions in between (receding horizon),
-optionally binarising the gripper command at 0. One JSON row per run goes to `--out`
-(settings, per-suite success with its binomial SE, training loss, timings, device).
+trained with L1 (or L2) on normalised actions, or with flow matching (`--loss=flow`: the MLP
+is a velocity field sampled from noise in FLOW_STEPS Euler steps, as pi0's action expert).
+It is evaluated in closed loop with the project's own rollout (`oat_jax.evaluate.
+run_episodes`: the fixed eval init states, each task's horizon, `env.step`'s clipping) by
+a state agent that renders nothing: it queries the MLP every `--execute` steps and plays the
+chunk's actions in between (receding horizon), optionally binarising the gripper command at
+0. One JSON row per run goes to `--out` (settings, per-suite success with its binomial SE,
+the goals reached per task, training loss, timings, device).
 
 Demos: `--demos=DIR` reads a generated dataset's task files (`states` = [qpos, qvel],
 `actions`, the task from the file's `task_name`); `--collect=N` instead runs the scripted
@@ -78,6 +80,8 @@ PHASE_NAMES = (
 TIMER_SCALE = 40.0
 EXPERT_MODES = ("full", "no_noise", "fixed")
 STD_FLOOR = 1e-2  # constant inputs (parked objects, unused action dims) normalise to 0
+FLOW_STEPS = 10  # Euler steps of the flow head's sampler (pi0 uses 10)
+LOSSES = ("l1", "l2", "flow")
 
 
 # ============================================================================ data
@@ -413,14 +417,32 @@ def mlp_init(rng: jax.Array, d_in: int, width: int, depth: int, d_out: int) -> l
     ]
 
 
-def predict(model: dict, x: jax.Array) -> jax.Array:
-    """model params, raw features (B, F) -> action chunk (B, MAX_CHUNK, 7), de-normalised."""
-    h = (x - model["x_mean"]) / model["x_std"] * model["mask"]
-    for layer in model["layers"][:-1]:
+def _mlp(layers: list, h: jax.Array) -> jax.Array:
+    for layer in layers[:-1]:
         h = jax.nn.gelu(h @ layer["w"] + layer["b"])
-    out = h @ model["layers"][-1]["w"] + model["layers"][-1]["b"]
-    out = out.reshape(x.shape[0], MAX_CHUNK, 7)
-    return out * model["a_std"] + model["a_mean"]
+    return h @ layers[-1]["w"] + layers[-1]["b"]
+
+
+def flow_velocity(layers: list, h: jax.Array, x: jax.Array, tau: jax.Array) -> jax.Array:
+    """The flow head's velocity: normalised features h (B, F), the noisy normalised chunk
+    x (B, MAX_CHUNK * 7) at flow time tau (B,) -> (B, MAX_CHUNK * 7)."""
+    return _mlp(layers, jnp.concatenate([h, x, tau[:, None]], -1))
+
+
+def predict(model: dict, x: jax.Array, noise: jax.Array | None = None) -> jax.Array:
+    """model params, raw features (B, F) -> action chunk (B, MAX_CHUNK, 7), de-normalised.
+    A flow model (`"flow"` in model) integrates its velocity from `noise` (B, MAX_CHUNK * 7)
+    (zeros when None) to flow time 1 in FLOW_STEPS Euler steps, as pi0 samples."""
+    h = (x - model["x_mean"]) / model["x_std"] * model["mask"]
+    b = x.shape[0]
+    if "flow" in model:
+        out = jnp.zeros((b, MAX_CHUNK * 7)) if noise is None else noise
+        for i in range(FLOW_STEPS):
+            tau = jnp.full((b,), i / FLOW_STEPS)
+            out = out + flow_velocity(model["layers"], h, out, tau) / FLOW_STEPS
+    else:
+        out = _mlp(model["layers"], h)
+    return out.reshape(b, MAX_CHUNK, 7) * model["a_std"] + model["a_mean"]
 
 
 def train(
@@ -440,8 +462,9 @@ def train(
     """Trains the MLP; returns (model params, mean loss of each `log_every` steps)."""
     if not 1 <= chunk <= MAX_CHUNK:
         raise ValueError(f"--chunk must be in [1, {MAX_CHUNK}]; got {chunk}")
-    if loss not in ("l1", "l2"):
-        raise ValueError(f"--loss must be l1 or l2; got {loss!r}")
+    if loss not in LOSSES:
+        raise ValueError(f"--loss must be one of {LOSSES}; got {loss!r}")
+    flow = loss == "flow"
     data = {k: jnp.asarray(v) for k, v in arrays.items()}
     n = len(arrays["t"])
     x_all = np.asarray(
@@ -454,19 +477,36 @@ def train(
         "mask": jnp.asarray(mask),
         "a_mean": jnp.asarray(a_flat.mean(0)),
         "a_std": jnp.asarray(np.maximum(a_flat.std(0), STD_FLOOR)),
-        "layers": mlp_init(jax.random.key(seed), x_all.shape[1], width, depth, MAX_CHUNK * 7),
+        "layers": mlp_init(
+            jax.random.key(seed),
+            x_all.shape[1] + flow * (MAX_CHUNK * 7 + 1),
+            width,
+            depth,
+            MAX_CHUNK * 7,
+        ),
     }
+    if flow:
+        model["flow"] = jnp.zeros(())
     x_all = jnp.asarray(x_all)
     k_mask = (jnp.arange(MAX_CHUNK) < chunk).astype(jnp.float32)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.scale_by_adam())
     layers = model.pop("layers")
     opt_state = opt.init(layers)
 
-    def loss_fn(layers, fixed, x, target, valid):
+    def loss_fn(layers, fixed, x, target, valid, key):
         m = dict(fixed, layers=layers)
-        pred = (predict(m, x) - m["a_mean"]) / m["a_std"]
         tgt = (target - m["a_mean"]) / m["a_std"]
-        err = jnp.abs(pred - tgt) if loss == "l1" else jnp.square(pred - tgt)
+        if flow:  # conditional flow matching: x_tau = tau a + (1 - tau) eps, v = a - eps
+            k_eps, k_tau = jax.random.split(key)
+            a = tgt.reshape(x.shape[0], -1)
+            eps = jax.random.normal(k_eps, a.shape)
+            tau = jax.random.uniform(k_tau, (x.shape[0],))
+            h = (x - m["x_mean"]) / m["x_std"] * m["mask"]
+            v = flow_velocity(layers, h, tau[:, None] * a + (1 - tau[:, None]) * eps, tau)
+            err = jnp.square(v - (a - eps)).reshape(tgt.shape)
+        else:
+            pred = (predict(m, x) - m["a_mean"]) / m["a_std"]
+            err = jnp.abs(pred - tgt) if loss == "l1" else jnp.square(pred - tgt)
         w = valid.astype(jnp.float32) * k_mask
         return jnp.sum(err.mean(-1) * w) / jnp.maximum(w.sum(), 1.0)
 
@@ -474,8 +514,11 @@ def train(
     def run(layers, opt_state, key, step0, total, fixed, x_all, target, valid):
         def body(c, i):
             layers, opt_state = c
-            idx = jax.random.randint(jax.random.fold_in(key, i), (batch,), 0, n)
-            l, g = jax.value_and_grad(loss_fn)(layers, fixed, x_all[idx], target[idx], valid[idx])
+            k_idx, k_loss = jax.random.split(jax.random.fold_in(key, i))
+            idx = jax.random.randint(k_idx, (batch,), 0, n)
+            l, g = jax.value_and_grad(loss_fn)(
+                layers, fixed, x_all[idx], target[idx], valid[idx], k_loss
+            )
             u, opt_state = opt.update(g, opt_state)
             frac = (step0 + i).astype(jnp.float32) / total
             scale = -lr * 0.5 * (1.0 + jnp.cos(jnp.pi * frac))  # cosine decay to 0
@@ -560,6 +603,7 @@ def state_agent():
         return {
             "exec": executor_init(state.task_id.shape[0]),
             "expert": expert.init((), keys, state),
+            "keys": keys,
         }
 
     def act(params, carry, state, obs, ids, attn_mask):
@@ -572,11 +616,18 @@ def state_agent():
             state.t,
             jnp.stack([es.phase, es.sub, es.timer], -1),
         )
+        # a flow model's noise: from the episode's key and the step, so runs repeat
+        noise = jax.vmap(
+            lambda k, t: jax.random.normal(jax.random.fold_in(k, t), (MAX_CHUNK * 7,))
+        )(carry["keys"], state.t)
         ex, a = executor_step(
-            carry["exec"], predict(params["model"], x), params["execute"], params["binarize"]
+            carry["exec"],
+            predict(params["model"], x, noise),
+            params["execute"],
+            params["binarize"],
         )
         es_carry, _ = expert.act((), carry["expert"], state, None, ids, attn_mask)
-        return {"exec": ex, "expert": es_carry}, a
+        return {"exec": ex, "expert": es_carry, "keys": carry["keys"]}, a
 
     def prompt_tokens(instructions):
         n = len(instructions)
@@ -603,6 +654,17 @@ def suite_table(names: Sequence[str], success: np.ndarray) -> dict[str, Any]:
         "mean": float(np.mean(ps)),
         "mean_se": float(math.sqrt(sum(s * s for s in ses)) / len(ses)),
     }
+
+
+def goal_fractions(names: Sequence[str], reached: np.ndarray) -> dict[str, list[float]]:
+    """reached (n_tasks, n_episodes, G) bool (goals that held at some step) -> per task the
+    fraction of episodes that reached each of its goals, in the task's order."""
+    table = tasks.task_table()
+    out = {}
+    for i, n in enumerate(names):
+        g = int(np.sum(np.asarray(table.goal_kind[tasks.task_id(n)]) != tasks.KIND_NONE))
+        out[n] = [round(float(x), 3) for x in reached[i, :, :g].mean(0)]
+    return out
 
 
 RUN_KEYS = (
@@ -723,7 +785,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--width", type=int, default=512)
     p.add_argument("--depth", type=int, default=3)
-    p.add_argument("--loss", default="l1")
+    p.add_argument("--loss", default="l1", help=f"one of {LOSSES}")
     p.add_argument("--features", default="state,task", help=f"groups of {GROUPS}")
     p.add_argument("--history", type=int, default=0, help="previous actions as input")
     p.add_argument("--binarize_gripper", type=int, default=0)
@@ -840,7 +902,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
             "binarize": jnp.bool_(bool(a.binarize_gripper)),
         }
         run_agent = dataclasses.replace(agent, params=params)
-        shape_key = (a.width, a.depth)
+        shape_key = (a.width, a.depth, a.loss == "flow")
         if shape_key not in rollouts:
             rollouts[shape_key] = evaluate.build_rollout(run_agent, spec, settings)
         t2 = time.time()
@@ -863,6 +925,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
             "demo_mean_length": float(np.mean([len(x) for x in demos.actions])),
             **table,
             "per_task": {n: float(s.mean()) for n, s in zip(names, ep.success)},
+            "goals_reached": goal_fractions(names, ep.goals),
             "mean_steps": float(ep.steps.mean()),
             "train_loss": losses,
             **val_row,

@@ -295,3 +295,93 @@ def test_main_writes_a_row(tmp_path):
     assert row["suites"]["spatial"]["episodes"] == 1
     assert row["suites"]["spatial"]["success"] in (0.0, 1.0)
     assert row["chunk"] == 4 and row["execute"] == 2
+
+
+def test_flow_sampler_integrates_a_constant_velocity():
+    """Velocity layers whose output is the constant c: ten Euler steps from noise n end at
+    n + c, de-normalised by the action statistics (hand-computed)."""
+    d = sb.feature_dim(3, 2)
+    n_out = sb.MAX_CHUNK * 7
+    layers = sb.mlp_init(sb.jax.random.key(0), d + n_out + 1, 8, 1, n_out)
+    c = np.linspace(-1, 1, n_out).astype(np.float32)
+    layers[-1] = {"w": jnp.zeros_like(layers[-1]["w"]), "b": jnp.asarray(c)}
+    a_mean, a_std = jnp.arange(7, dtype=jnp.float32) / 10, 2 * jnp.ones(7)
+    model = {
+        "x_mean": jnp.zeros(d),
+        "x_std": jnp.ones(d),
+        "mask": jnp.ones(d),
+        "a_mean": a_mean,
+        "a_std": a_std,
+        "layers": layers,
+        "flow": jnp.zeros(()),
+    }
+    noise = np.random.default_rng(1).normal(size=(2, n_out)).astype(np.float32)
+    out = np.asarray(sb.predict(model, jnp.ones((2, d)), jnp.asarray(noise)))
+    want = (noise + c).reshape(2, sb.MAX_CHUNK, 7) * 2.0 + np.arange(7) / 10
+    np.testing.assert_allclose(out, want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(  # no noise: from zeros
+        np.asarray(sb.predict(model, jnp.ones((2, d)))),
+        np.broadcast_to(c.reshape(sb.MAX_CHUNK, 7) * 2.0 + np.arange(7) / 10, out.shape),
+        rtol=1e-5,
+        atol=1e-5,
+    )
+
+
+def test_flow_training_fits_a_deterministic_demo():
+    """Flow matching on actions that are a function of the state: the loss falls, and the
+    sampled first action lands near the demo's (the sampler's L1 well below the actions'
+    spread)."""
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(128, 3)).astype(np.float32)
+    act = np.tanh(q @ rng.normal(size=(3, 7))).astype(np.float32)
+    demos = sb.Demos(np.array([0]), [q], [np.zeros((128, 2), np.float32)], [act])
+    arrays = sb.training_arrays(demos)
+    model, losses = sb.train(
+        arrays,
+        sb.feature_mask(3, 2, ["state"], 0),
+        chunk=1,
+        steps=2000,
+        batch=64,
+        width=128,
+        depth=2,
+        loss="flow",
+        log_every=500,
+    )
+    assert "flow" in model and losses[-1] < 0.5 * losses[0], losses
+    l1 = sb.validate(model, arrays)["val_l1"]
+    spread = float(np.abs(act - act.mean(0)).mean())
+    assert l1 < 0.4 * spread, (l1, spread)  # predicting the mean gives about 1.0 * spread
+
+
+def test_drop_phases_removes_those_steps():
+    phase = lambda ph: np.stack([ph, np.zeros_like(ph), np.zeros_like(ph)], -1)
+    q = [np.arange(5, dtype=np.float32)[:, None], np.arange(3, dtype=np.float32)[:, None]]
+    a = [np.arange(5 * 7, dtype=np.float32).reshape(5, 7), np.ones((3, 7), np.float32)]
+    demos = sb.Demos(
+        np.array([0, 1]),
+        q,
+        [x.copy() for x in q],
+        a,
+        [phase(np.array([0, 0, 1, 2, 0])), phase(np.array([1, 1, 1]))],
+    )
+    kept = demos.drop_phases(["start"])
+    np.testing.assert_array_equal(kept.qpos[0][:, 0], [2, 3])
+    np.testing.assert_array_equal(kept.actions[0], a[0][[2, 3]])
+    np.testing.assert_array_equal(kept.actions[1], a[1])
+    assert demos.drop_phases([]) is demos
+    with pytest.raises(ValueError, match="unknown phases \\['begin'\\]"):
+        demos.drop_phases(["begin"])
+    with pytest.raises(ValueError, match="phase records"):
+        sb.Demos(np.array([0]), q[:1], q[:1], a[:1]).drop_phases(["start"])
+
+
+def test_goal_fractions_per_task():
+    """spatial/0 has one goal, long/0 two: per task, the fraction of episodes reaching each
+    (padding goals left out)."""
+    reached = np.zeros((2, 4, 2), bool)
+    reached[0, :, 1] = True  # padding goal of the one-goal task
+    reached[0, :3, 0] = True
+    reached[1, :, 0] = True
+    reached[1, :1, 1] = True
+    out = sb.goal_fractions(["spatial/0", "long/0"], reached)
+    assert out == {"spatial/0": [0.75], "long/0": [1.0, 0.25]}
