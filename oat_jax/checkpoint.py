@@ -897,6 +897,15 @@ def load_tokenizer_proto(path: str, step: int | None = None) -> tuple[bytes, str
     return base64.b64decode(tok["model_b64"]), tok["kind"]
 
 
+def _numpy_handler(th):
+    """Orbax's numpy handler without its defensive copy where this Orbax offers the switch
+    (older releases have no `deepcopy_host_arrays` and do not copy)."""
+    try:
+        return th.NumpyHandler(deepcopy_host_arrays=False)
+    except TypeError:
+        return th.NumpyHandler()
+
+
 def save_params(
     path: str,
     variables: Mapping,
@@ -919,7 +928,7 @@ def save_params(
         (int, th.ScalarHandler()),
         (float, th.ScalarHandler()),
         (np.number, th.ScalarHandler()),
-        (np.ndarray, th.NumpyHandler(deepcopy_host_arrays=False)),
+        (np.ndarray, _numpy_handler(th)),
     )
     # Host numpy leaves only (a view for arrays already on the CPU).
     variables = jax.tree.map(np.asarray, dict(variables))
