@@ -15,6 +15,8 @@ stage() {  # name cap cmd...
   if [ "$cap" -lt 1 ]; then echo "stage $name skipped (cap ${cap}s)" | tee -a "$LOG"; return; fi
   local t0=$SECONDS
   echo "== $name (cap ${cap}s)" >> "$OUT/stages.log"
-  timeout -k 10 "$cap" "$@" >> "$OUT/stages.log" 2>&1
+  # SIGTERM at the cap, SIGKILL GRACE seconds later: train.py saves a checkpoint on SIGTERM,
+  # and a 100M-parameter save with its optimizer state needs more than 10 s
+  timeout -k "${GRACE:-30}" "$cap" "$@" >> "$OUT/stages.log" 2>&1
   echo "stage $name rc=$? $((SECONDS - t0))s" | tee -a "$LOG"
 }
