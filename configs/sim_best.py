@@ -27,7 +27,11 @@ and the heads of `common.HEADS` (`:tokens` = the paper's autoregressive tokens, 
 no proprio; `:parallel` = K x 7 action tokens decoded in one pass; `:flow` = flow matching
 on the same positions; `:no_proprio`).
 
-Expect: not measured yet.
+Expect (one H200, 2026-12-24, seed 0, docs/results.md "The chunked recipe"): with
+`--config.train.steps=3000` on 50 demos per task, 1,603 training samples/s at batch 64
+(25 steps/s without checkpoints, 11.8 % MFU) and, at step 2750 with `--execute=4`, 52.5 %
+success over the 40 tasks x 10 episodes (spatial 40, object 58, goal 66, long 46). The
+patch baseline, more steps and other seeds are not measured yet.
 """
 
 from configs import common, sim_256
