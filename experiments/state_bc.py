@@ -431,15 +431,18 @@ def flow_velocity(layers: list, h: jax.Array, x: jax.Array, tau: jax.Array) -> j
 
 def predict(model: dict, x: jax.Array, noise: jax.Array | None = None) -> jax.Array:
     """model params, raw features (B, F) -> action chunk (B, MAX_CHUNK, 7), de-normalised.
-    A flow model (`"flow"` in model) integrates its velocity from `noise` (B, MAX_CHUNK * 7)
-    (zeros when None) to flow time 1 in FLOW_STEPS Euler steps, as pi0 samples."""
+    A flow model (`"flow"` in model: (MAX_CHUNK * 7,), 1 on the trained chunk's actions)
+    integrates its velocity from `noise` (B, MAX_CHUNK * 7) (zeros when None) to flow time 1
+    in FLOW_STEPS Euler steps, as pi0 samples; the actions past the chunk stay 0."""
     h = (x - model["x_mean"]) / model["x_std"] * model["mask"]
     b = x.shape[0]
     if "flow" in model:
-        out = jnp.zeros((b, MAX_CHUNK * 7)) if noise is None else noise
+        # the actions past the chunk are never trained: held at 0 in and out
+        keep = model["flow"]
+        out = (jnp.zeros((b, MAX_CHUNK * 7)) if noise is None else noise) * keep
         for i in range(FLOW_STEPS):
             tau = jnp.full((b,), i / FLOW_STEPS)
-            out = out + flow_velocity(model["layers"], h, out, tau) / FLOW_STEPS
+            out = out + flow_velocity(model["layers"], h, out, tau) * keep / FLOW_STEPS
     else:
         out = _mlp(model["layers"], h)
     return out.reshape(b, MAX_CHUNK, 7) * model["a_std"] + model["a_mean"]
@@ -485,8 +488,8 @@ def train(
             MAX_CHUNK * 7,
         ),
     }
-    if flow:
-        model["flow"] = jnp.zeros(())
+    if flow:  # (MAX_CHUNK * 7,) 1 on the chunk's actions
+        model["flow"] = jnp.repeat((jnp.arange(MAX_CHUNK) < chunk).astype(jnp.float32), 7)
     x_all = jnp.asarray(x_all)
     k_mask = (jnp.arange(MAX_CHUNK) < chunk).astype(jnp.float32)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.scale_by_adam())
@@ -498,8 +501,9 @@ def train(
         tgt = (target - m["a_mean"]) / m["a_std"]
         if flow:  # conditional flow matching: x_tau = tau a + (1 - tau) eps, v = a - eps
             k_eps, k_tau = jax.random.split(key)
-            a = tgt.reshape(x.shape[0], -1)
-            eps = jax.random.normal(k_eps, a.shape)
+            keep = fixed["flow"]
+            a = tgt.reshape(x.shape[0], -1) * keep
+            eps = jax.random.normal(k_eps, a.shape) * keep
             tau = jax.random.uniform(k_tau, (x.shape[0],))
             h = (x - m["x_mean"]) / m["x_std"] * m["mask"]
             v = flow_velocity(layers, h, tau[:, None] * a + (1 - tau[:, None]) * eps, tau)
@@ -592,9 +596,10 @@ def executor_step(
 
 def state_agent():
     """An `oat_jax.evaluate.Agent` playing the MLP's chunks from the env state (no render).
-    params: {'model', 'execute' () int32, 'binarize' () bool}. The scripted expert runs
-    beside it (its actions unused) so that its phase, subgoal and timer can be an input: the
-    'phase' feature group, an oracle of the demonstrator's hidden state."""
+    params: {'model', 'execute' () int32, 'binarize' () bool, 'flow_noise' () float32}. The
+    scripted expert runs beside it (its actions unused) so that its phase, subgoal and timer
+    can be an input: the 'phase' feature group, an oracle of the demonstrator's hidden
+    state."""
     from oat_jax import evaluate
 
     expert = evaluate.expert_agent()
@@ -622,7 +627,7 @@ def state_agent():
         )(carry["keys"], state.t)
         ex, a = executor_step(
             carry["exec"],
-            predict(params["model"], x, noise),
+            predict(params["model"], x, noise * params["flow_noise"]),
             params["execute"],
             params["binarize"],
         )
@@ -683,6 +688,7 @@ RUN_KEYS = (
     "expert",
     "seed",
     "drop_phases",
+    "flow_noise",
 )
 
 
@@ -789,6 +795,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", default="state,task", help=f"groups of {GROUPS}")
     p.add_argument("--history", type=int, default=0, help="previous actions as input")
     p.add_argument("--binarize_gripper", type=int, default=0)
+    p.add_argument(
+        "--flow_noise", type=float, default=1.0, help="scale of the flow sampler's noise (0: none)"
+    )
     p.add_argument(
         "--drop_phases", default="", help="expert phases whose steps training skips (start,...)"
     )
@@ -900,6 +909,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
             "model": model,
             "execute": jnp.int32(a.execute),
             "binarize": jnp.bool_(bool(a.binarize_gripper)),
+            "flow_noise": jnp.float32(a.flow_noise),
         }
         run_agent = dataclasses.replace(agent, params=params)
         shape_key = (a.width, a.depth, a.loss == "flow")

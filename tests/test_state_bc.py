@@ -299,7 +299,8 @@ def test_main_writes_a_row(tmp_path):
 
 def test_flow_sampler_integrates_a_constant_velocity():
     """Velocity layers whose output is the constant c: ten Euler steps from noise n end at
-    n + c, de-normalised by the action statistics (hand-computed)."""
+    n + c on the chunk's actions and at 0 past it, de-normalised by the action statistics
+    (hand-computed)."""
     d = sb.feature_dim(3, 2)
     n_out = sb.MAX_CHUNK * 7
     layers = sb.mlp_init(sb.jax.random.key(0), d + n_out + 1, 8, 1, n_out)
@@ -313,15 +314,18 @@ def test_flow_sampler_integrates_a_constant_velocity():
         "a_mean": a_mean,
         "a_std": a_std,
         "layers": layers,
-        "flow": jnp.zeros(()),
+        "flow": jnp.repeat((jnp.arange(sb.MAX_CHUNK) < 8).astype(jnp.float32), 7),
     }
+    keep = np.repeat(np.arange(sb.MAX_CHUNK) < 8, 7)  # a chunk of 8: the rest held at 0
     noise = np.random.default_rng(1).normal(size=(2, n_out)).astype(np.float32)
     out = np.asarray(sb.predict(model, jnp.ones((2, d)), jnp.asarray(noise)))
-    want = (noise + c).reshape(2, sb.MAX_CHUNK, 7) * 2.0 + np.arange(7) / 10
+    want = np.where(keep, noise + c, 0.0).reshape(2, sb.MAX_CHUNK, 7) * 2.0 + np.arange(7) / 10
     np.testing.assert_allclose(out, want, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(  # no noise: from zeros
         np.asarray(sb.predict(model, jnp.ones((2, d)))),
-        np.broadcast_to(c.reshape(sb.MAX_CHUNK, 7) * 2.0 + np.arange(7) / 10, out.shape),
+        np.broadcast_to(
+            np.where(keep, c, 0.0).reshape(sb.MAX_CHUNK, 7) * 2.0 + np.arange(7) / 10, out.shape
+        ),
         rtol=1e-5,
         atol=1e-5,
     )
