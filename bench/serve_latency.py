@@ -9,6 +9,7 @@ connection per client):
 
 - in-process: `serve.policy_actions` at batch 1 on an already prepared image, `--requests`
   calls in this process (the server idle): p50 / p99, and the serial calls per second;
+  then calls at `--max_batch`: their samples per second bound what batching can buy here;
 - server, batch 1: one client sending `--requests` requests one after another
   (`--frame` px camera frames, which the server resizes): p50 / p99 round trip, and the
   latency added over the in-process call (p50 - p50, p99 - p99);
@@ -180,36 +181,58 @@ def percentiles(seconds: list[float]) -> tuple[float, float]:
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
 
 
-def in_process(checkpoint: str, frame: int, n: int) -> tuple[list[float], int]:
-    """Seconds per batch-1 policy call on a prepared image (after one warm-up call), and
-    the robot state's size the model reads (0: none)."""
+def in_process(
+    checkpoint: str, frame: int, n: int, max_batch: int = 1
+) -> tuple[list[float], int, float]:
+    """Seconds per batch-1 policy call on a prepared image (after one warm-up call), the
+    robot state's size the model reads (0: none), and the samples per second of in-process
+    calls at `max_batch`: what dynamic batching can reach at best on this device."""
     from oat_jax import serve
 
     runner, _ = serve.load_runner(checkpoint)
     req = serve.parse_request(request(frame, state_dim=runner.proprio_dim))
     item = runner.prepare(req)
-    runner([item], 1)
-    times = []
-    for _ in range(n):
-        t = time.perf_counter()
-        runner([item], 1)
-        times.append(time.perf_counter() - t)
-    return times, runner.proprio_dim
+
+    def timed(b: int, calls: int) -> list[float]:
+        runner([item] * b, b)
+        out = []
+        for _ in range(calls):
+            t = time.perf_counter()
+            runner([item] * b, b)
+            out.append(time.perf_counter() - t)
+        return out
+
+    times = timed(1, n)
+    batched = timed(max_batch, max(n // max_batch, 10))
+    return times, runner.proprio_dim, max_batch / float(np.mean(batched))
 
 
-def serial_client(port: int, frame: int, n: int, state_dim: int = 0) -> list[float]:
+def serial_client(
+    port: int, frame: int, n: int, state_dim: int = 0
+) -> tuple[list[float], list[float], list[float]]:
+    """Round-trip seconds of `n` requests sent one after another on one connection, and
+    the server's own account of them (`server_timing`): milliseconds from handing the
+    prepared request to the batcher to its actions (infer_ms), and from receiving the
+    previous request to sending its reply (prev_total_ms). Round trip minus total is the
+    network and the client; total minus infer is parsing, preprocessing and packing."""
     from oat_jax.serve import packb
 
     with contextlib.ExitStack() as stack:
         ws, _ = connect(stack, port)
         payload = packb(request(frame, state_dim=state_dim))
         infer(ws, payload)  # the first request after connect
-        times = []
-        for _ in range(n):
+        times, infer_ms, total_ms = [], [], []
+        # a reply tells the previous request's total: one request more closes the last,
+        # so the three lists pair request by request (infer <= total <= round trip)
+        for i in range(n + 1):
             t = time.perf_counter()
-            infer(ws, payload)
-            times.append(time.perf_counter() - t)
-    return times
+            timing = infer(ws, payload)["server_timing"]
+            if i:
+                total_ms.append(timing["prev_total_ms"])
+            if i < n:
+                times.append(time.perf_counter() - t)
+                infer_ms.append(timing["infer_ms"])
+    return times, infer_ms, total_ms
 
 
 def concurrent_clients(
@@ -279,7 +302,7 @@ def main(argv=None) -> dict:
 
     with tempfile.TemporaryDirectory(prefix="serve_bench_") as tmp:
         ckpt = args.checkpoint or random_checkpoint(os.path.join(tmp, "model"), args.config)
-        local, state_dim = in_process(ckpt, args.frame, args.requests)
+        local, state_dim, batched_sps = in_process(ckpt, args.frame, args.requests, args.max_batch)
         proc, port = start_server(
             ckpt,
             f"--max_batch={args.max_batch}",
@@ -287,7 +310,7 @@ def main(argv=None) -> dict:
             log_path=os.path.join(tmp, "server.log"),
         )
         try:
-            remote = serial_client(port, args.frame, args.requests, state_dim)
+            remote, infer_ms, total_ms = serial_client(port, args.frame, args.requests, state_dim)
             rps, batches = concurrent_clients(
                 port, args.frame, args.clients, args.seconds, state_dim
             )
@@ -309,7 +332,11 @@ def main(argv=None) -> dict:
         "server_p99_ms": r99,
         "added_p50_ms": r50 - l50,
         "added_p99_ms": r99 - l99,
+        "server_infer_p50_ms": float(np.percentile(infer_ms, 50)),
+        "server_total_p50_ms": float(np.percentile(total_ms, 50)),
         "serial_rps": serial_rps,
+        "batched_sps": batched_sps,
+        "batched_ratio": batched_sps / serial_rps,
         "clients": args.clients,
         "clients_rps": rps,
         "throughput_ratio": rps / serial_rps,
@@ -326,6 +353,7 @@ def main(argv=None) -> dict:
                 "server p50 / p99 ms",
                 "added p50 / p99 ms",
                 "serial req/s",
+                f"batch-{args.max_batch} calls, samples/s",
                 f"{args.clients} clients req/s",
                 "ratio",
             ],
@@ -336,11 +364,16 @@ def main(argv=None) -> dict:
                     f"{f(r50)} / {f(r99)}",
                     f"{f(r50 - l50)} / {f(r99 - l99)}",
                     f"{serial_rps:.0f}",
+                    f"{batched_sps:.0f} ({batched_sps / serial_rps:.2f}x)",
                     f"{rps:.0f}",
                     f"{rps / serial_rps:.2f}x",
                 ]
             ],
         )
+    )
+    print(
+        f"server's account at p50 (batch 1): {row['server_total_p50_ms']:.2f} ms from request "
+        f"to reply, of which {row['server_infer_p50_ms']:.2f} ms in the batcher and the policy"
     )
     print(f"replies by batch rows: {batches}; server exit status {rc}")
     return row

@@ -408,3 +408,27 @@ def test_chunked_server_needs_the_robot_state(chunked):
             )
         obs = {**good(6), "observation/state": np.linspace(-1, 1, 5)}
         np.testing.assert_allclose(infer(ws, obs)["actions"], reference(obs), rtol=1e-5, atol=1e-6)
+
+
+def test_serve_latency_bench_row(checkpoint, tmp_path):
+    """bench.serve_latency end to end on the tiny model: one row with every timing, the
+    server's own split of a batch-1 request inside its round trip, and replies counted by
+    the rows of the batch they ran in (every request of the throughput run answered)."""
+    out = str(tmp_path / "serve.jsonl")
+    row = bench.main(
+        [
+            f"--checkpoint={checkpoint}",
+            "--requests=8",
+            "--seconds=0.5",
+            "--clients=3",
+            "--max_batch=4",
+            f"--out={out}",
+        ]
+    )
+    with open(out) as f:
+        assert [json.loads(line) for line in f] == [json.loads(json.dumps(row))]
+    assert row["server_rc"] == 0
+    assert 0 < row["server_infer_p50_ms"] <= row["server_total_p50_ms"] <= row["server_p50_ms"]
+    assert row["in_process_p50_ms"] > 0 and row["batched_sps"] > 0
+    assert row["batched_ratio"] == pytest.approx(row["batched_sps"] / row["serial_rps"])
+    assert set(row["batches"]) <= {1, 2, 3} and sum(row["batches"].values()) > 0
