@@ -38,6 +38,11 @@ import numpy as np
 
 from bench import common
 
+# This process and the server's share one device: JAX's default preallocation (75 % of the
+# device's memory per process) would leave the second of them short, so both allocate as
+# they go (after the warm-up calls neither allocates again).
+SHARED_DEVICE_ENV = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 INSTRUCTIONS = ("put the red block on the plate", "push the blue cube to the left")
@@ -110,7 +115,7 @@ def start_server(
         stdout=subprocess.PIPE,
         stderr=log,
         text=True,
-        env=dict(os.environ, **(env or {})),
+        env=dict(os.environ, **SHARED_DEVICE_ENV, **(env or {})),
     )
     log.close()
     lines: queue.Queue = queue.Queue()
@@ -282,6 +287,8 @@ def device_name() -> str:
 
 
 def main(argv=None) -> dict:
+    for k, v in SHARED_DEVICE_ENV.items():  # read when JAX first starts its backend
+        os.environ.setdefault(k, v)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument(
         "--checkpoint",
