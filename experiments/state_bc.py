@@ -417,6 +417,11 @@ def mlp_init(rng: jax.Array, d_in: int, width: int, depth: int, d_out: int) -> l
     ]
 
 
+def _normalise(model: dict, x: jax.Array) -> jax.Array:
+    """Raw features (B, F) -> the MLP's input: standardised, unused groups masked to 0."""
+    return (x - model["x_mean"]) / model["x_std"] * model["mask"]
+
+
 def _mlp(layers: list, h: jax.Array) -> jax.Array:
     for layer in layers[:-1]:
         h = jax.nn.gelu(h @ layer["w"] + layer["b"])
@@ -434,7 +439,7 @@ def predict(model: dict, x: jax.Array, noise: jax.Array | None = None) -> jax.Ar
     A flow model (`"flow"` in model: (MAX_CHUNK * 7,), 1 on the trained chunk's actions)
     integrates its velocity from `noise` (B, MAX_CHUNK * 7) (zeros when None) to flow time 1
     in FLOW_STEPS Euler steps, as pi0 samples; the actions past the chunk stay 0."""
-    h = (x - model["x_mean"]) / model["x_std"] * model["mask"]
+    h = _normalise(model, x)
     b = x.shape[0]
     if "flow" in model:
         # the actions past the chunk are never trained: held at 0 in and out
@@ -488,10 +493,10 @@ def train(
             MAX_CHUNK * 7,
         ),
     }
-    if flow:  # (MAX_CHUNK * 7,) 1 on the chunk's actions
-        model["flow"] = jnp.repeat((jnp.arange(MAX_CHUNK) < chunk).astype(jnp.float32), 7)
-    x_all = jnp.asarray(x_all)
     k_mask = (jnp.arange(MAX_CHUNK) < chunk).astype(jnp.float32)
+    if flow:  # (MAX_CHUNK * 7,) 1 on the chunk's actions
+        model["flow"] = jnp.repeat(k_mask, 7)
+    x_all = jnp.asarray(x_all)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.scale_by_adam())
     layers = model.pop("layers")
     opt_state = opt.init(layers)
@@ -505,8 +510,8 @@ def train(
             a = tgt.reshape(x.shape[0], -1) * keep
             eps = jax.random.normal(k_eps, a.shape) * keep
             tau = jax.random.uniform(k_tau, (x.shape[0],))
-            h = (x - m["x_mean"]) / m["x_std"] * m["mask"]
-            v = flow_velocity(layers, h, tau[:, None] * a + (1 - tau[:, None]) * eps, tau)
+            x_tau = tau[:, None] * a + (1 - tau[:, None]) * eps
+            v = flow_velocity(layers, _normalise(m, x), x_tau, tau)
             err = jnp.square(v - (a - eps)).reshape(tgt.shape)
         else:
             pred = (predict(m, x) - m["a_mean"]) / m["a_std"]
@@ -664,12 +669,10 @@ def suite_table(names: Sequence[str], success: np.ndarray) -> dict[str, Any]:
 def goal_fractions(names: Sequence[str], reached: np.ndarray) -> dict[str, list[float]]:
     """reached (n_tasks, n_episodes, G) bool (goals that held at some step) -> per task the
     fraction of episodes that reached each of its goals, in the task's order."""
-    table = tasks.task_table()
-    out = {}
-    for i, n in enumerate(names):
-        g = int(np.sum(np.asarray(table.goal_kind[tasks.task_id(n)]) != tasks.KIND_NONE))
-        out[n] = [round(float(x), 3) for x in reached[i, :, :g].mean(0)]
-    return out
+    return {
+        n: [round(float(x), 3) for x in reached[i, :, : len(tasks.get(n).goals)].mean(0)]
+        for i, n in enumerate(names)
+    }
 
 
 RUN_KEYS = (
