@@ -1,14 +1,16 @@
 """The simulator recipe with action chunking and proprio: sim_256's model, data and schedule,
 an L1 regression head on 8-action chunks (OpenVLA-OFT's parallel decoding) and the proprio
-token, executed 4 actions per forward pass.
+token, its chunks run temporally ensembled (each control step's action the weighted mean of
+the chunks that predicted it).
 
     python train.py --config=configs/sim_best.py --workdir=runs/sim_best
-    python eval.py --checkpoint=runs/sim_best --execute=4 --suites=spatial,object,goal,long \
-        --episodes_per_task=50 --batch_size=200
+    python eval.py --checkpoint=runs/sim_best --execute=1 --temporal_ensemble \
+        --suites=spatial,object,goal,long --episodes_per_task=50 --batch_size=400
     python train.py --config=configs/sim_best.py:patches --workdir=runs/sim_best_patches
     python -m experiments.sim_claims --config=configs/sim_best.py --variants=oat,patches \
         --seeds=0,1,2 --steps=6000 --eval_every=2000 --episodes_per_task=50 \
-        --suites=spatial,object,goal,long --eval_batch_size=200 --execute=4 --out=runs/best
+        --suites=spatial,object,goal,long --eval_batch_size=200 --execute=1 --ensemble_coef=0.01 \
+        --out=runs/best
 
 What it changes from `configs/sim_256.py` (ViT-Ti/8 at 128 px, 12-layer 768-wide Llama,
 oracle Oat tokens, AdamW 3e-4 cosine, batch 64, crop augmentation, the four-suite dataset):
@@ -27,11 +29,11 @@ and the heads of `common.HEADS` (`:tokens` = the paper's autoregressive tokens, 
 no proprio; `:parallel` = K x 7 action tokens decoded in one pass; `:flow` = flow matching
 on the same positions; `:no_proprio`).
 
-Expect (one H200, 2026-12-24, seed 0, docs/results.md "The chunked recipe"): with
-`--config.train.steps=3000` on 50 demos per task, 1,603 training samples/s at batch 64
-(25 steps/s without checkpoints, 11.8 % MFU) and, at step 2750 with `--execute=4`, 52.5 %
-success over the 40 tasks x 10 episodes (spatial 40, object 58, goal 66, long 46). The
-patch baseline, more steps and other seeds are not measured yet.
+Expect (one H200, 2026-12-24, seed 0, docs/results.md "The chunked recipe"): 6,000 steps
+at batch 64 on 50 demos per task in under 5 minutes of training (27 steps/s, 1,740
+samples/s, 12.8 % MFU), then 70.8 % success over 40 tasks x 10 episodes temporally
+ensembled (spatial 75, object 76, goal 71, long 61) and 64.0 % with `--execute=4`. The patch
+baseline and other seeds are not measured yet.
 """
 
 from configs import common, sim_256
@@ -40,5 +42,6 @@ from configs import common, sim_256
 def get_config(arg: str = ""):
     """`sim_256.py:l1` and then `arg`'s variants (a later head variant replaces l1)."""
     c = sim_256.get_config("l1")
+    c.train.steps = 6_000  # the measured recipe (sim_small's 20,000 is not measured here)
     common.apply_variants(c, arg, {**common.ABLATIONS, **common.HEADS})
     return c
