@@ -1,16 +1,22 @@
 #!/usr/bin/env bash
-# One GPU call of the 7B's action latency: the autoregressive policy (bf16 and int8 weights)
+# GPU calls of the 7B's action latency: the autoregressive policy (bf16 and int8 weights)
 # and the parallel-decoding heads (one forward pass per chunk of K actions), oat and patches,
 # side by side on one card, random weights. Each stage runs under its own wall-clock cap and
-# all of them under BUDGET seconds (default 440: the call ends within 8 minutes on an H100);
-# rows land in $OUT/latency_*.jsonl as they finish, the markdown table of all of them is
-# printed last. STAGES="a b" runs only those:
+# all of them under BUDGET seconds (default 560: a call ends within 10 minutes); rows land in
+# $OUT/latency_*.jsonl as they finish, the markdown table of all of them is printed last. A
+# stage costs 20 s of random weights per (head, K), about a minute of compile and then its
+# timed calls (H200, 2026-12-24), so the latency rows take two calls:
+#   bash bench/gpu_decode.sh             the goals' rows: STAGES=$FIRST
+#   STAGES="$SECOND" bash bench/gpu_decode.sh   the rest (the names below)
+# STAGES="a b" runs only those:
 #   bandwidth     the device's read bandwidth (what every row's memory floor divides by)
-#   ar_oat        oat, 7 greedy tokens, bf16 then int8 weights, batch 1
-#   par_oat       oat, parallel head, K = 1 and 8, batches 1, 8, 64
+#   par_oat       oat, parallel head, K = 8, batches 1, 8, 64
+#   ar_oat        oat, 7 greedy tokens, bf16 then int8 weights, batch 1, each traced for 2
+#                 more calls: the rows' 'profile' says where the device time goes
 #   ar_oat64      ar_oat at batch 64: int8's token agreement with bf16 over 448 tokens
 #   par_patches   patches (256 visual tokens), parallel head, K = 8, batches 1, 8, 64
 #   ar_patches    patches, 7 greedy tokens, bf16, batches 1, 64
+#   par_oat_k1    oat, parallel head, K = 1, batches 1, 64
 #   ar_oat_apart  ar_oat's bf16 row with q/k/v and gate/up apart (the policy fuses them)
 #   l1_oat        oat, the L1-regression head, K = 8, batches 1, 64
 # The training A/B, not run by default, a call of its own (STAGES="train_scan train_unrolled"
@@ -20,7 +26,7 @@
 #                 scanned step's 15 % memcpy), same process flags otherwise
 #   peer16, peer256              the PyTorch peer given Oat's 16 visual tokens / all 256
 #
-#   [STAGES=...] [BUDGET=440] bash bench/gpu_decode.sh
+#   [STAGES=...] [BUDGET=560] bash bench/gpu_decode.sh
 # LAT_ARGS / TT_ARGS / PEER_ARGS are appended to every latency / train / peer command (they
 # win): the CPU smoke of every stage at tiny sizes is
 #   LAT_ARGS="--llm=llama-tiny-test --vision=vit-tiny-test --image_size=64 --batches=1,2 \
@@ -28,8 +34,10 @@
 #     --iters=1 --window=1 --fast_compile=true" PEER_ARGS="--preset=cpu-smoke --no_peft \
 #     --batches=2" BW_BYTES=$((64 << 20)) STAGES="..." OUT=/tmp/smoke bash bench/gpu_decode.sh
 set -u
-STAGES=${STAGES:-"bandwidth ar_oat par_oat ar_oat64 par_patches ar_patches ar_oat_apart l1_oat"}
-BUDGET=${BUDGET:-440}
+FIRST="bandwidth par_oat ar_oat ar_oat64"
+SECOND="bandwidth par_patches ar_patches par_oat_k1 ar_oat_apart l1_oat"
+STAGES=${STAGES:-$FIRST}
+BUDGET=${BUDGET:-560}
 source "$(dirname "$0")/gpu_stage.sh"
 # A stage's cap, cut to what is left of the budget (0: skipped by `stage`).
 cap() { local left=$((BUDGET - SECONDS)); echo $(($1 < left ? $1 : left)); }
@@ -40,23 +48,26 @@ stage bandwidth "$(cap 40)" python -c "
 from bench.latency import read_bandwidth
 print(f'read bandwidth {read_bandwidth($BW_BYTES) / 1e12:.3f} TB/s')"
 # In priority order: a stage that would start past the budget is skipped.
-# Batch-1 goals: bf16 <= 40 ms (floor 38.4 ms at 2.40 TB/s), int8 <= 25 ms (floor 19.6).
-stage ar_oat "$(cap 130)" $LAT --tokenizers=oat --action_head=tokens --quantize=none,int8 \
-  --batches=1 --out="$OUT/latency_ar.jsonl" ${LAT_ARGS:-}
 # Goals: one chunk of 8 at batch 1 <= 15 ms (floor 6.0 ms), >= 5,000 actions/s at batch 64.
-stage par_oat "$(cap 120)" $LAT --tokenizers=oat --action_head=parallel --action_chunk=8,1 \
+stage par_oat "$(cap 170)" $LAT --tokenizers=oat --action_head=parallel --action_chunk=8 \
   --batches=1,8,64 --out="$OUT/latency_par.jsonl" ${LAT_ARGS:-}
-# int8's token agreement over a held-out batch of 64 (448 tokens), and AR actions/s there.
-stage ar_oat64 "$(cap 120)" $LAT --tokenizers=oat --action_head=tokens --quantize=none,int8 \
-  --batches=64 --out="$OUT/latency_ar.jsonl" ${LAT_ARGS:-}
-stage par_patches "$(cap 80)" $LAT --tokenizers=patches --action_head=parallel \
-  --action_chunk=8 --batches=1,8,64 --out="$OUT/latency_par.jsonl" ${LAT_ARGS:-}
-stage ar_patches "$(cap 80)" $LAT --tokenizers=patches --action_head=tokens --batches=1,64 \
+# Batch-1 goals: bf16 <= 40 ms (floor 38.4 ms at 2.40 TB/s), int8 <= 25 ms (floor 19.6).
+stage ar_oat "$(cap 160)" $LAT --tokenizers=oat --action_head=tokens --quantize=none,int8 \
+  --batches=1 --profile_calls=2 --profile_dir=/tmp/trace_ar_oat \
   --out="$OUT/latency_ar.jsonl" ${LAT_ARGS:-}
+# int8's token agreement over a held-out batch of 64 (448 tokens), and AR actions/s there.
+stage ar_oat64 "$(cap 150)" $LAT --tokenizers=oat --action_head=tokens --quantize=none,int8 \
+  --batches=64 --out="$OUT/latency_ar.jsonl" ${LAT_ARGS:-}
+stage par_patches "$(cap 150)" $LAT --tokenizers=patches --action_head=parallel \
+  --action_chunk=8 --batches=1,8,64 --out="$OUT/latency_par.jsonl" ${LAT_ARGS:-}
+stage ar_patches "$(cap 130)" $LAT --tokenizers=patches --action_head=tokens --batches=1,64 \
+  --out="$OUT/latency_ar.jsonl" ${LAT_ARGS:-}
+stage par_oat_k1 "$(cap 120)" $LAT --tokenizers=oat --action_head=parallel --action_chunk=1 \
+  --batches=1,64 --out="$OUT/latency_par.jsonl" ${LAT_ARGS:-}
 # The A/B of the policy's fused q/k/v and gate/up (ar_oat's bf16 row) against them apart.
-stage ar_oat_apart "$(cap 80)" $LAT --tokenizers=oat --action_head=tokens --batches=1 \
+stage ar_oat_apart "$(cap 110)" $LAT --tokenizers=oat --action_head=tokens --batches=1 \
   --fuse_projections=false --out="$OUT/latency_ar.jsonl" ${LAT_ARGS:-}
-stage l1_oat "$(cap 70)" $LAT --tokenizers=oat --action_head=l1 --action_chunk=8 \
+stage l1_oat "$(cap 110)" $LAT --tokenizers=oat --action_head=l1 --action_chunk=8 \
   --batches=1,64 --out="$OUT/latency_l1.jsonl" ${LAT_ARGS:-}
 
 # The training A/B (and the peer beside it), for a call of its own.

@@ -317,7 +317,9 @@ def run(
                 actions_per_s=b * variant.chunk / ms * 1e3,
             )
             if profile_calls:  # where the device time of a call goes (bench/trace_summary.py)
-                out = os.path.join(profile_dir, f"latency_{name}_b{b}")
+                out = os.path.join(
+                    profile_dir, f"latency_{name}_{variant.name}_b{b}".replace(" ", "_")
+                )
                 try:
                     row["profile"] = trace_summary.trace_calls(
                         lambda: exe(policy.state, obs), profile_calls, out
