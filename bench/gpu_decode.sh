@@ -11,8 +11,9 @@
 # STAGES="a b" runs only those:
 #   bandwidth     the device's read bandwidth (what every row's memory floor divides by)
 #   par_oat       oat, parallel head, K = 8, batches 1, 8, 64
-#   ar_oat        oat, 7 greedy tokens, bf16 then int8 weights, batch 1, each traced for 2
-#                 more calls: the rows' 'profile' says where the device time goes
+#   ar_oat        oat, 7 greedy tokens, bf16 then int8 weights (XLA's matmul, then int8-gemv's
+#                 multiply-reduce), batch 1, each traced for 2 more calls: the rows'
+#                 'profile' says where the device time goes
 #   ar_oat64      ar_oat at batch 64: int8's token agreement with bf16 over 448 tokens
 #   par_patches   patches (256 visual tokens), parallel head, K = 8, batches 1, 8, 64
 #   ar_patches    patches, 7 greedy tokens, bf16, batches 1, 64
@@ -52,7 +53,8 @@ print(f'read bandwidth {read_bandwidth($BW_BYTES) / 1e12:.3f} TB/s')"
 stage par_oat "$(cap 170)" $LAT --tokenizers=oat --action_head=parallel --action_chunk=8 \
   --batches=1,8,64 --out="$OUT/latency_par.jsonl" ${LAT_ARGS:-}
 # Batch-1 goals: bf16 <= 40 ms (floor 38.4 ms at 2.40 TB/s), int8 <= 25 ms (floor 19.6).
-stage ar_oat "$(cap 160)" $LAT --tokenizers=oat --action_head=tokens --quantize=none,int8 \
+stage ar_oat "$(cap 170)" $LAT --tokenizers=oat --action_head=tokens \
+  --quantize=none,int8,int8-gemv \
   --batches=1 --profile_calls=2 --profile_dir=/tmp/trace_ar_oat \
   --out="$OUT/latency_ar.jsonl" ${LAT_ARGS:-}
 # int8's token agreement over a held-out batch of 64 (448 tokens), and AR actions/s there.

@@ -27,8 +27,9 @@ slower per action. `unroll_layers=False` keeps the stack (faster to compile).
 The policy decodes with a copy of the LLM laid out for it (`inference_model`): LoRA
 adapters merged into the kernels, each block's q/k/v and gate/up projections fused into one
 matmul each (`llama.fuse_projections`; `fuse_projections=False` keeps them apart), and with
-`quantize='int8'` the linears on int8 weights (`oat_jax.models.quant`: half the bytes each
-decode step reads).
+`quantize='int8'` (or `'int8-gemv'`: the batch-1 decode's matmuls as one multiply-reduce
+each) the linears on int8 weights (`oat_jax.models.quant`: half the bytes each decode step
+reads).
 
 `load_policy(workdir)` restores a `train.py` checkpoint: weights, config, norm statistics and
 the tokenizer stored with it. A checkpoint without norm statistics, of another stage, or
@@ -245,7 +246,7 @@ def inference_model(model: VLA, *, fuse: bool = True, quantize: str | None = Non
     if fuse:
         llama_lib.fuse_projections(copy.llm)
     if quantize:
-        quant.quantize_linears(copy.llm)
+        quant.quantize_linears(copy.llm, quantize=quantize)
     return copy
 
 

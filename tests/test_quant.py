@@ -50,6 +50,38 @@ def test_quantize_and_matmul_equal_float64_reference():
     assert np.all(np.abs(w - want_q * want_s) <= want_s / 2 + 1e-12)
 
 
+def test_int8_gemv_is_a_multiply_reduce_equal_to_the_reference():
+    """int8-gemv: up to GEMV_MAX_ROWS rows the product is a float32 multiply-reduce (no
+    dot_general in the program, so no bf16 copy of the kernel), equal to the float64
+    reference of the quantised weights as closely as the matmul is; more rows take the
+    matmul and give its result bit for bit."""
+    rng = np.random.default_rng(3)
+    w = rng.normal(0, 0.02, (64, 24)).astype(np.float32)
+    q, s = quant.quantize_int8(jnp.asarray(w))
+    want_q, want_s = np_quantize(w)
+    gemv = quant.Int8Linear(q, s, dtype="bfloat16", gemv=True)
+    dot = quant.Int8Linear(q, s, dtype="bfloat16")
+    n = quant.GEMV_MAX_ROWS
+    for shape in [(1, 64), (2, 1, 64), (n, 64)]:  # a decode step's rows: one per batch row
+        x = jnp.asarray(rng.normal(size=shape), jnp.bfloat16)
+        prims = {e.primitive.name for e in jax.make_jaxpr(gemv)(x).jaxpr.eqns}
+        assert "dot_general" not in prims and "reduce_sum" in prims, prims
+        ref = np.asarray(x, np.float64) @ (want_q * want_s)  # x as the layer sees it (bf16)
+        y = gemv(x)
+        assert y.dtype == jnp.bfloat16 and y.shape == shape[:-1] + (24,)
+        # Products exact in float32, summed in float32, then one bf16 rounding of the output.
+        np.testing.assert_allclose(np.asarray(y, np.float64), ref, rtol=8e-3, atol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(y, np.float32), np.asarray(dot(x), np.float32), rtol=8e-3, atol=1e-5
+        )
+        np.testing.assert_allclose(
+            np.asarray(gemv.columns(x, 4, 9), np.float64), ref[..., 4:9], rtol=8e-3, atol=1e-5
+        )
+    x = jnp.asarray(rng.normal(size=(n + 1, 64)), jnp.bfloat16)
+    assert "dot_general" in {e.primitive.name for e in jax.make_jaxpr(gemv)(x).jaxpr.eqns}
+    np.testing.assert_array_equal(np.asarray(gemv(x)), np.asarray(dot(x)))
+
+
 def test_stacked_kernels_get_per_layer_scales():
     rng = np.random.default_rng(1)
     w = rng.normal(size=(3, 16, 8)).astype(np.float32) * np.array([1.0, 5.0, 0.1])[:, None, None]
@@ -161,21 +193,28 @@ def test_lora_is_merged_before_quantisation(tok):
         quant.quantized(model, "int4")
 
 
-def test_policy_quantize_option(tok):
-    """Policy(quantize='int8') holds int8 (fused) LLM kernels with their scales and gives
-    the actions of the policy built from `quant.quantized(model)` (quantised, then fused)."""
+@pytest.mark.parametrize("fmt", ["int8", "int8-gemv"])
+def test_policy_quantize_option(tok, fmt):
+    """Policy(quantize=fmt) holds int8 (fused) LLM kernels with their scales and gives
+    the actions of the policy built from `quant.quantized(model, fmt)` (quantised, then
+    fused)."""
     from oat_jax import actions as A
     from oat_jax.policy import Policy
 
     cfg = _cfg(tok)
     model = vla_lib.build_vla(cfg, seed=0)
     stats = A.compute_norm_stats(np.random.default_rng(0).normal(size=(50, 7)))
-    pol = Policy(model, tok, stats, prompt_len=24, quantize="int8")
+    pol = Policy(model, tok, stats, prompt_len=24, quantize=fmt)
     flat = dict(nnx.to_flat_state(pol.state))
     q = flat[("llm", "layers", 0, "mlp", "gate_up_proj", "kernel")][...]
     assert q.dtype == jnp.int8 and q.shape[1] == 2 * cfg.llm_config.intermediate_size
     assert flat[("llm", "layers", 0, "mlp", "gate_up_proj", "scale")][...].shape == (q.shape[1],)
-    ref = Policy(quant.quantized(model), tok, stats, prompt_len=24)
+    assert all(
+        m.gemv == (fmt == "int8-gemv")
+        for _, m in nnx.iter_modules(nnx.merge(pol.graphdef, pol.state).llm)
+        if isinstance(m, quant.Int8Linear)
+    )
+    ref = Policy(quant.quantized(model, fmt), tok, stats, prompt_len=24)
     obs, prompts = _obs(tok, cfg, 4, seed=5)
     obs = obs.replace(ids=None, attn_mask=None)
     np.testing.assert_array_equal(pol(obs, prompts), ref(obs, prompts))

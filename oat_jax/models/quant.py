@@ -10,7 +10,14 @@ bytes over the memory bandwidth; int8 weights halve those bytes against bf16. Ea
 symmetric and per output channel, and a layer computes `x @ (q * s)` as `(x @ q) * s`: the
 same product (s is constant along the contracted axis), with q converted to the compute
 dtype inside the matmul (exact: |q| <= 127 fits bf16's 8-bit mantissa) and the scale applied
-to the float32 accumulator, so the weights are read as int8 and never materialised in bf16.
+to the float32 accumulator.
+
+Two formats, the same weights: `int8` leaves that matmul to XLA, whose GPU GEMMs may convert
+the whole int8 kernel to bf16 in memory first (then the layer reads more bytes than in bf16);
+`int8-gemv` computes a matmul of at most `GEMV_MAX_ROWS` rows (a batch-1 decode step) as an
+elementwise product and a sum over the input axis, one reduction fusion that reads each int8
+weight once, and larger ones as `int8` does. The products are exact in float32 (bf16 x int8
+has at most 16 significant bits), so both sum the same terms, in different orders.
 
 Inference only: `quantize_linears(module)` swaps the `nnx.Linear`s of a module tree for
 `Int8Linear`s in place; `quantized(vla)` gives a copy of a VLA whose LLM runs int8 weights
@@ -20,13 +27,17 @@ weights are `Int8Weight` variables, not `nnx.Param`s.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
-QUANTIZE = (None, "int8")
+QUANTIZE = (None, "int8", "int8-gemv")
+# int8-gemv's multiply-reduce runs on the vector units: at a few rows it is bound by the
+# weight bytes like the matmul, at a batch's rows by arithmetic the tensor cores do faster.
+GEMV_MAX_ROWS = 8
 # The LM head is excluded by default: decoding reads only its 256 action-id columns
 # (`Llama.logits(vocab=...)`), and a quantised head would shift the logits it compares.
 DEFAULT_EXCLUDE: tuple[str, ...] = ("lm_head",)
@@ -52,32 +63,48 @@ def quantize_int8(w: jax.Array) -> tuple[jax.Array, jax.Array]:
     return q, scale
 
 
-def int8_matmul(x: jax.Array, q: jax.Array, scale: jax.Array, dtype, out_dtype=None) -> jax.Array:
+def int8_matmul(
+    x: jax.Array, q: jax.Array, scale: jax.Array, dtype, out_dtype=None, gemv: bool = False
+) -> jax.Array:
     """`x (..., in) @ (q (in, out) * scale (out,))` computed as `(x @ q) * scale`.
 
     The matmul runs in `dtype` (q converted inside it) with a float32 accumulator; the
-    result is cast to `out_dtype` (default `dtype`).
+    result is cast to `out_dtype` (default `dtype`). With `gemv` and at most
+    `GEMV_MAX_ROWS` rows in x, `x @ q` is a float32 multiply-reduce over the input axis.
     """
     dtype = jnp.dtype(dtype)
-    y = jnp.einsum(
-        "...i,io->...o", x.astype(dtype), q.astype(dtype), preferred_element_type=jnp.float32
-    )
+    xd = x.astype(dtype)
+    if gemv and math.prod(x.shape[:-1]) <= GEMV_MAX_ROWS:
+        prod = xd.astype(jnp.float32)[..., :, None] * q.astype(jnp.float32)
+        y = jnp.sum(prod, axis=-2)
+    else:
+        y = jnp.einsum("...i,io->...o", xd, q.astype(dtype), preferred_element_type=jnp.float32)
     return (y * scale.astype(jnp.float32)).astype(out_dtype or dtype)
 
 
 class Int8Linear(nnx.Module):
     """A bias-free `nnx.Linear` with int8 weights: `kernel (in, out) int8` and `scale
-    (out,) float32` (with a leading layer axis when stacked by `scan_layers`)."""
+    (out,) float32` (with a leading layer axis when stacked by `scan_layers`); `gemv`: few-row
+    matmuls as `int8_matmul`'s multiply-reduce (the `int8-gemv` format)."""
 
-    def __init__(self, kernel: jax.Array, scale: jax.Array, *, dtype, preferred_element_type=None):
+    def __init__(
+        self,
+        kernel: jax.Array,
+        scale: jax.Array,
+        *,
+        dtype,
+        preferred_element_type=None,
+        gemv: bool = False,
+    ):
         self.kernel = Int8Weight(kernel)
         self.scale = Int8Weight(scale)
         self.in_features, self.out_features = kernel.shape[-2], kernel.shape[-1]
         self.dtype = jnp.dtype(dtype)
         self.out_dtype = preferred_element_type
+        self.gemv = gemv
 
     @classmethod
-    def from_linear(cls, linear: nnx.Linear) -> Int8Linear:
+    def from_linear(cls, linear: nnx.Linear, gemv: bool = False) -> Int8Linear:
         if linear.bias is not None:
             raise ValueError(
                 f"Int8Linear has no bias; the layer {linear.in_features} -> "
@@ -89,16 +116,18 @@ class Int8Linear(nnx.Module):
             scale,
             dtype=linear.dtype or linear.kernel[...].dtype,
             preferred_element_type=linear.preferred_element_type,
+            gemv=gemv,
         )
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        return int8_matmul(x, self.kernel[...], self.scale[...], self.dtype, self.out_dtype)
+        return int8_matmul(
+            x, self.kernel[...], self.scale[...], self.dtype, self.out_dtype, self.gemv
+        )
 
     def columns(self, x: jax.Array, lo: int, hi: int) -> jax.Array:
         """The output columns `[lo, hi)` only (reads those weight columns only)."""
-        return int8_matmul(
-            x, self.kernel[..., lo:hi], self.scale[..., lo:hi], self.dtype, self.out_dtype
-        )
+        k, s = self.kernel[..., lo:hi], self.scale[..., lo:hi]
+        return int8_matmul(x, k, s, self.dtype, self.out_dtype, self.gemv)
 
 
 def linear_columns(layer: nnx.Module, x: jax.Array, lo: int, hi: int) -> jax.Array:
@@ -130,10 +159,13 @@ def linear_columns(layer: nnx.Module, x: jax.Array, lo: int, hi: int) -> jax.Arr
     return y
 
 
-def quantize_linears(module: nnx.Module, exclude: Sequence[str] = DEFAULT_EXCLUDE) -> nnx.Module:
+def quantize_linears(
+    module: nnx.Module, exclude: Sequence[str] = DEFAULT_EXCLUDE, quantize: str = "int8"
+) -> nnx.Module:
     """Replaces every `nnx.Linear` of `module` whose name is not in `exclude` by its
-    `Int8Linear`, in place; returns `module`. Refuses LoRA layers (merge them first: the
-    adapters would otherwise be dropped) and a tree with nothing to quantise."""
+    `Int8Linear` in the format `quantize` ('int8' or 'int8-gemv'), in place; returns
+    `module`. Refuses LoRA layers (merge them first: the adapters would otherwise be
+    dropped) and a tree with nothing to quantise."""
     from oat_jax.models.lora import LoRALinear
 
     found = [
@@ -149,11 +181,15 @@ def quantize_linears(module: nnx.Module, exclude: Sequence[str] = DEFAULT_EXCLUD
         )
     if not found:
         raise ValueError(f"quantize_linears found no nnx.Linear in {type(module).__name__}")
+    if quantize not in QUANTIZE[1:]:
+        raise ValueError(
+            f"quantize_linears: quantize must be one of {QUANTIZE[1:]}; got {quantize!r}"
+        )
     for path, linear in found:
         parent = module
         for p in path[:-1]:
             parent = parent[p] if isinstance(p, int) else getattr(parent, p)
-        new = Int8Linear.from_linear(linear)
+        new = Int8Linear.from_linear(linear, gemv=quantize == "int8-gemv")
         if isinstance(path[-1], int):
             parent[path[-1]] = new
         else:
@@ -178,12 +214,13 @@ def quantized(model: nnx.Module, quantize: str | None = "int8") -> nnx.Module:
     copy = nnx.clone(model)
     target = getattr(copy, "llm", copy)
     merge_lora(target)
-    quantize_linears(target)
+    quantize_linears(target, quantize=quantize)
     return copy
 
 
 __all__ = [
     "QUANTIZE",
+    "GEMV_MAX_ROWS",
     "DEFAULT_EXCLUDE",
     "Int8Weight",
     "Int8Linear",
