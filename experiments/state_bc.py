@@ -466,8 +466,13 @@ def train(
     loss: str = "l1",
     seed: int = 0,
     log_every: int = 1000,
+    ema: float = 0.0,
 ) -> tuple[dict, list[float]]:
-    """Trains the MLP; returns (model params, mean loss of each `log_every` steps)."""
+    """Trains the MLP; returns (model params, mean loss of each `log_every` steps). With
+    `ema` in (0, 1) the params returned are the exponential moving average of the
+    iterates, `e <- ema e + (1 - ema) p` after every step (from e = the initial params)."""
+    if not 0.0 <= ema < 1.0:
+        raise ValueError(f"--ema must be in [0, 1); got {ema}")
     if not 1 <= chunk <= MAX_CHUNK:
         raise ValueError(f"--chunk must be in [1, {MAX_CHUNK}]; got {chunk}")
     if loss not in LOSSES:
@@ -520,9 +525,9 @@ def train(
         return jnp.sum(err.mean(-1) * w) / jnp.maximum(w.sum(), 1.0)
 
     @jax.jit
-    def run(layers, opt_state, key, step0, total, fixed, x_all, target, valid):
+    def run(layers, ema_layers, opt_state, key, step0, total, fixed, x_all, target, valid):
         def body(c, i):
-            layers, opt_state = c
+            layers, ema_layers, opt_state = c
             k_idx, k_loss = jax.random.split(jax.random.fold_in(key, i))
             idx = jax.random.randint(k_idx, (batch,), 0, n)
             l, g = jax.value_and_grad(loss_fn)(
@@ -532,14 +537,17 @@ def train(
             frac = (step0 + i).astype(jnp.float32) / total
             scale = -lr * 0.5 * (1.0 + jnp.cos(jnp.pi * frac))  # cosine decay to 0
             layers = jax.tree.map(lambda p, d: p + scale * d, layers, u)
-            return (layers, opt_state), l
+            ema_layers = jax.tree.map(lambda e, p: ema * e + (1 - ema) * p, ema_layers, layers)
+            return (layers, ema_layers, opt_state), l
 
-        return jax.lax.scan(body, (layers, opt_state), jnp.arange(log_every))
+        return jax.lax.scan(body, (layers, ema_layers, opt_state), jnp.arange(log_every))
 
     key, losses = jax.random.key(seed + 1), []
+    ema_layers = layers
     for s0 in range(0, steps, log_every):
-        (layers, opt_state), ls = run(
+        (layers, ema_layers, opt_state), ls = run(
             layers,
+            ema_layers,
             opt_state,
             jax.random.fold_in(key, s0),
             jnp.int32(s0),
@@ -550,7 +558,7 @@ def train(
             data["valid"],
         )
         losses.append(float(jnp.mean(ls)))
-    return dict(model, layers=layers), losses
+    return dict(model, layers=ema_layers if ema else layers), losses
 
 
 def validate(model: dict, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -684,6 +692,7 @@ RUN_KEYS = (
     "width",
     "depth",
     "loss",
+    "ema",
     "features",
     "history",
     "binarize_gripper",
@@ -795,6 +804,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=512)
     p.add_argument("--depth", type=int, default=3)
     p.add_argument("--loss", default="l1", help=f"one of {LOSSES}")
+    p.add_argument("--ema", type=float, default=0.0, help="evaluate the EMA of the weights")
     p.add_argument("--features", default="state,task", help=f"groups of {GROUPS}")
     p.add_argument("--history", type=int, default=0, help="previous actions as input")
     p.add_argument("--binarize_gripper", type=int, default=0)
@@ -905,6 +915,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
             loss=a.loss,
             seed=a.seed,
             log_every=args.log_every,
+            ema=a.ema,
         )
         train_s = time.time() - t1
         val_row = validate(model, training_arrays(val)) if len(val.task_ids) else {}

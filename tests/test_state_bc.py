@@ -389,3 +389,36 @@ def test_goal_fractions_per_task():
     reached[1, :1, 1] = True
     out = sb.goal_fractions(["spatial/0", "long/0"], reached)
     assert out == {"spatial/0": [0.75], "long/0": [1.0, 0.25]}
+
+
+def test_ema_weights_between_the_initial_and_the_final_iterate():
+    """--ema: e <- m e + (1 - m) p after each step, from e = the initial weights. After 10
+    steps m = 0.5 weighs the initial weights by 0.5**10 (the result is the last iterates'
+    average, near the final weights), m = 0.999 by 0.999**10 = 0.990 (near the initial
+    weights, which `mlp_init` with the seed's key gives independently)."""
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(64, 3)).astype(np.float32)
+    act = np.tanh(q @ rng.normal(size=(3, 7))).astype(np.float32)
+    demos = sb.Demos(np.array([0]), [q], [np.zeros((64, 2), np.float32)], [act])
+    arrays, mask = sb.training_arrays(demos), sb.feature_mask(3, 2, ["state"], 0)
+    kw = dict(chunk=1, steps=10, batch=32, width=16, depth=2, log_every=5, lr=1e-2, seed=3)
+    final = sb.train(arrays, mask, **kw)[0]["layers"]
+    init = sb.mlp_init(sb.jax.random.key(3), sb.feature_dim(3, 2), 16, 2, sb.MAX_CHUNK * 7)
+    slow = sb.train(arrays, mask, ema=0.999, **kw)[0]["layers"]
+    fast = sb.train(arrays, mask, ema=0.5, **kw)[0]["layers"]
+
+    def dist(a, b):
+        return float(
+            sum(
+                np.abs(np.asarray(x) - np.asarray(y)).sum()
+                for x, y in zip(sb.jax.tree.leaves(a), sb.jax.tree.leaves(b))
+            )
+        )
+
+    moved = dist(final, init)
+    assert moved > 0
+    # slow: e_10 - init = 0.001 * sum_t 0.999**(10-t) (p_t - init), about 1 % of the path
+    assert dist(slow, init) < 0.2 * moved
+    assert dist(fast, final) < 0.5 * moved
+    with pytest.raises(ValueError, match="--ema must be in"):
+        sb.train(arrays, mask, ema=1.0, **kw)
