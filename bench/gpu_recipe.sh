@@ -4,7 +4,7 @@
 #
 #   [CONFIG=configs/sim_best.py VARIANT= SEED=0 STEPS=6000 BATCH=64 DEMOS=50] \
 #   [EXECUTE= ENSEMBLE=1 EPISODES=10 SUITES=spatial,object,goal,long RUNS=runs] \
-#   [TRAIN_S=460 EVAL_S=120 CKPT_EVERY=2000] bash bench/gpu_recipe.sh
+#   [TRAIN_S=420 EVAL_S=120 CKPT_EVERY=2000] bash bench/gpu_recipe.sh
 #
 # EXECUTE lists the actions run per chunk (one eval each, e.g. "4 8"); ENSEMBLE=1 (the
 # default; ENSEMBLE= drops it) adds a temporally ensembled eval (every step re-plans). The
@@ -25,7 +25,7 @@ EXECUTE=${EXECUTE:-}; ENSEMBLE=${ENSEMBLE-1}; EPISODES=${EPISODES:-10}
 SUITES=${SUITES:-spatial,object,goal,long}
 NAME=$(basename "$CONFIG" .py)${VARIANT:+_${VARIANT//,/_}}_s${SEED}
 WORK=$RUNS/$NAME
-stage train "${TRAIN_S:-460}" python train.py --config="$CONFIG${VARIANT:+:$VARIANT}" \
+stage train "${TRAIN_S:-420}" python train.py --config="$CONFIG${VARIANT:+:$VARIANT}" \
   --workdir="$WORK" --config.seed="$SEED" --config.train.steps="$STEPS" \
   --config.train.batch_size="$BATCH" --config.train.ckpt_every="${CKPT_EVERY:-2000}" \
   --config.train.tqdm=False --config.train.log_every=500 \

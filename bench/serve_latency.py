@@ -14,7 +14,9 @@ connection per client):
   (`--frame` px camera frames, which the server resizes): p50 / p99 round trip, and the
   latency added over the in-process call (p50 - p50, p99 - p99);
 - throughput: `--clients` clients, each a thread with its own connection sending requests
-  back to back for `--seconds`: requests per second, and that over the serial calls' rate.
+  back to back for `--seconds`: requests per second, and that over the serial in-process
+  calls' rate and over one client's serial round trips through the server (what the
+  server's batching adds).
 
 Without --checkpoint the model is configs/<--config>.py (default tiny) with 'patches' tokens
 (no helper models) and random weights (`random_checkpoint`). Prints one table; --out appends
@@ -325,6 +327,7 @@ def main(argv=None) -> dict:
             rc = stop_server(proc)
     (l50, l99), (r50, r99) = percentiles(local), percentiles(remote)
     serial_rps = 1.0 / float(np.mean(local))
+    one_client_rps = 1.0 / float(np.mean(remote))  # dynamic batching's own baseline
     row = {
         "bench": "serve_latency",
         "device": device_name(),
@@ -347,6 +350,8 @@ def main(argv=None) -> dict:
         "clients": args.clients,
         "clients_rps": rps,
         "throughput_ratio": rps / serial_rps,
+        "one_client_rps": one_client_rps,
+        "over_one_client": rps / one_client_rps,
         "batches": batches,
         "server_rc": rc,
     }
@@ -362,7 +367,8 @@ def main(argv=None) -> dict:
                 "serial req/s",
                 f"batch-{args.max_batch} calls, samples/s",
                 f"{args.clients} clients req/s",
-                "ratio",
+                "over serial",
+                "over 1 client",
             ],
             [
                 [
@@ -374,6 +380,7 @@ def main(argv=None) -> dict:
                     f"{batched_sps:.0f} ({batched_sps / serial_rps:.2f}x)",
                     f"{rps:.0f}",
                     f"{rps / serial_rps:.2f}x",
+                    f"{rps / one_client_rps:.2f}x ({one_client_rps:.0f})",
                 ]
             ],
         )

@@ -431,4 +431,7 @@ def test_serve_latency_bench_row(checkpoint, tmp_path):
     assert 0 < row["server_infer_p50_ms"] <= row["server_total_p50_ms"] <= row["server_p50_ms"]
     assert row["in_process_p50_ms"] > 0 and row["batched_sps"] > 0
     assert row["batched_ratio"] == pytest.approx(row["batched_sps"] / row["serial_rps"])
+    # one client's rate is the mean round trip's inverse: within the p50 / p99 it brackets
+    assert 1e3 / row["server_p99_ms"] <= row["one_client_rps"] <= 1e3 / row["server_p50_ms"] * 2
+    assert row["over_one_client"] == pytest.approx(row["clients_rps"] / row["one_client_rps"])
     assert set(row["batches"]) <= {1, 2, 3} and sum(row["batches"].values()) > 0
