@@ -489,7 +489,7 @@ def test_latency_tiny_rows_floor_and_plot(tmp_path):
         assert r["card"] == "cpu" and r["command"].startswith("python -m bench.latency --llm=")
         assert r["fused"] is True  # the policy's decoding layout
         assert r["profile"]["steps"] == 2 and r["profile"]["processes"] == ["/host:CPU"]
-        assert os.path.isdir(tmp_path / "traces" / f"latency_oat_b{r['batch']}")
+        assert os.path.isdir(tmp_path / "traces" / f"latency_oat_tokens_K=1_b{r['batch']}")
     png = imageio.imread(tmp_path / "l.png")
     assert png.shape[0] > 200 and png.shape[1] > 600
 
