@@ -380,7 +380,7 @@ def main(argv=None) -> dict:
                     f"{batched_sps:.0f} ({batched_sps / serial_rps:.2f}x)",
                     f"{rps:.0f}",
                     f"{rps / serial_rps:.2f}x",
-                    f"{rps / one_client_rps:.2f}x ({one_client_rps:.0f})",
+                    f"{row['over_one_client']:.2f}x ({one_client_rps:.0f})",
                 ]
             ],
         )

@@ -537,7 +537,8 @@ def train(
             frac = (step0 + i).astype(jnp.float32) / total
             scale = -lr * 0.5 * (1.0 + jnp.cos(jnp.pi * frac))  # cosine decay to 0
             layers = jax.tree.map(lambda p, d: p + scale * d, layers, u)
-            ema_layers = jax.tree.map(lambda e, p: ema * e + (1 - ema) * p, ema_layers, layers)
+            if ema:  # static: without it the carry passes through untouched
+                ema_layers = jax.tree.map(lambda e, p: ema * e + (1 - ema) * p, ema_layers, layers)
             return (layers, ema_layers, opt_state), l
 
         return jax.lax.scan(body, (layers, ema_layers, opt_state), jnp.arange(log_every))

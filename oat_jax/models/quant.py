@@ -168,6 +168,9 @@ def quantize_linears(
     dropped) and a tree with nothing to quantise."""
     from oat_jax.models.lora import LoRALinear
 
+    check_quantize(quantize)
+    if quantize is None:
+        raise ValueError(f"quantize_linears needs one of {QUANTIZE[1:]}; got None")
     found = [
         (path, m)
         for path, m in nnx.iter_modules(module)
@@ -181,10 +184,6 @@ def quantize_linears(
         )
     if not found:
         raise ValueError(f"quantize_linears found no nnx.Linear in {type(module).__name__}")
-    if quantize not in QUANTIZE[1:]:
-        raise ValueError(
-            f"quantize_linears: quantize must be one of {QUANTIZE[1:]}; got {quantize!r}"
-        )
     for path, linear in found:
         parent = module
         for p in path[:-1]:
