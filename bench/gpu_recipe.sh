@@ -2,7 +2,7 @@
 # One GPU call of the simulator recipe (configs/sim_best.py): train a variant, then evaluate
 # its newest checkpoint at each receding-horizon setting, every stage under its own cap.
 #
-#   [CONFIG=configs/sim_best.py VARIANT= SEED=0 STEPS=6000 BATCH=64 DEMOS=50] \
+#   [CONFIG=configs/sim_best.py VARIANT= SEED=0 STEPS=12000 BATCH=64 DEMOS=50] \
 #   [EXECUTE= ENSEMBLE=1 EPISODES=10 SUITES=spatial,object,goal,long RUNS=runs] \
 #   [TRAIN_S=420 EVAL_S=120 CKPT_EVERY=2000] bash bench/gpu_recipe.sh
 #
@@ -14,13 +14,14 @@
 # resumes it), on the final checkpoint. Reports land in $RUNS/<name>/eval/*/report.json and
 # the workdir without checkpoints is copied to $OUT. On an H200 (2026-12-24) a fresh machine
 # needs two calls of the defaults: 2.2 min to generate 50 demos per task, 1 min to compile,
-# 27 steps/s, so the first call stops near step 4,000; the second resumes, finishes in about
-# 2.5 minutes and evaluates (40 tasks x 10 episodes: 15-25 s plus 45 s to compile).
+# 27 steps/s, so the first call stops near step 4,900; the second resumes, finishes the
+# 12,000 steps in about 4.5 minutes and evaluates (40 tasks x 10 episodes: 25 s plus 40 s to
+# compile).
 set -u
 source "$(dirname "$0")/gpu_stage.sh"
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 CONFIG=${CONFIG:-configs/sim_best.py}; VARIANT=${VARIANT:-}; SEED=${SEED:-0}
-STEPS=${STEPS:-6000}; BATCH=${BATCH:-64}; DEMOS=${DEMOS:-50}; RUNS=${RUNS:-runs}
+STEPS=${STEPS:-12000}; BATCH=${BATCH:-64}; DEMOS=${DEMOS:-50}; RUNS=${RUNS:-runs}
 EXECUTE=${EXECUTE:-}; ENSEMBLE=${ENSEMBLE-1}; EPISODES=${EPISODES:-10}
 SUITES=${SUITES:-spatial,object,goal,long}
 NAME=$(basename "$CONFIG" .py)${VARIANT:+_${VARIANT//,/_}}_s${SEED}

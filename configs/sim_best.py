@@ -8,7 +8,7 @@ the chunks that predicted it).
         --suites=spatial,object,goal,long --episodes_per_task=50 --batch_size=400
     python train.py --config=configs/sim_best.py:patches --workdir=runs/sim_best_patches
     python -m experiments.sim_claims --config=configs/sim_best.py --variants=oat,patches \
-        --seeds=0,1,2 --steps=6000 --eval_every=2000 --episodes_per_task=50 \
+        --seeds=0,1,2 --steps=12000 --eval_every=4000 --episodes_per_task=50 \
         --suites=spatial,object,goal,long --eval_batch_size=200 --execute=1 --ensemble_coef=0.01 \
         --out=runs/best
 
@@ -29,11 +29,11 @@ and the heads of `common.HEADS` (`:tokens` = the paper's autoregressive tokens, 
 no proprio; `:parallel` = K x 7 action tokens decoded in one pass; `:flow` = flow matching
 on the same positions; `:no_proprio`).
 
-Expect (one H200, 2026-12-24, seed 0, docs/results.md "The chunked recipe"): 6,000 steps
-at batch 64 on 50 demos per task in under 5 minutes of training (27 steps/s, 1,740
-samples/s, 12.8 % MFU), then 70.8 % success over 40 tasks x 10 episodes temporally
-ensembled (spatial 75, object 76, goal 71, long 61) and 64.0 % with `--execute=4`. The patch
-baseline and other seeds are not measured yet.
+Expect (one H200, 2026-12-24, seed 0, docs/results.md "The chunked recipe"): 12,000 steps
+at batch 64 on 50 demos per task in 8 minutes of training (27 steps/s, 1,747 samples/s,
+12.9 % MFU), then 81.0 ± 0.8 % success over 40 tasks x 50 episodes temporally ensembled
+(spatial 85.6, object 86.0, goal 83.4, long 69.0). 6,000 steps give 70.8 % (40 x 10
+episodes). The patch baseline and other seeds are not measured yet.
 """
 
 from configs import common, sim_256
@@ -42,6 +42,6 @@ from configs import common, sim_256
 def get_config(arg: str = ""):
     """`sim_256.py:l1` and then `arg`'s variants (a later head variant replaces l1)."""
     c = sim_256.get_config("l1")
-    c.train.steps = 6_000  # the measured recipe (sim_small's 20,000 is not measured here)
+    c.train.steps = 12_000  # the measured recipe; its loss still falls at the end
     common.apply_variants(c, arg, {**common.ABLATIONS, **common.HEADS})
     return c
