@@ -53,14 +53,17 @@ def test_quantize_and_matmul_equal_float64_reference():
 def test_int8_gemv_is_a_multiply_reduce_equal_to_the_reference():
     """int8-gemv: up to GEMV_MAX_ROWS rows the product is a float32 multiply-reduce (no
     dot_general in the program, so no bf16 copy of the kernel), equal to the float64
-    reference of the quantised weights as closely as the matmul is; more rows take the
-    matmul and give its result bit for bit."""
+    reference of the quantised weights as closely as the matmul is; more rows take a matmul
+    on the transposed kernel, equal to the reference as closely."""
     rng = np.random.default_rng(3)
     w = rng.normal(0, 0.02, (64, 24)).astype(np.float32)
     q, s = quant.quantize_int8(jnp.asarray(w))
     want_q, want_s = np_quantize(w)
     gemv = quant.Int8Linear(q, s, dtype="bfloat16", gemv=True)
     dot = quant.Int8Linear(q, s, dtype="bfloat16")
+    # Stored (out, in): the sum over `in` runs along contiguous memory.
+    np.testing.assert_array_equal(np.asarray(gemv.kernel[...]), want_q.T)
+    np.testing.assert_array_equal(np.asarray(gemv.kernel_in_out()), want_q)
     n = quant.GEMV_MAX_ROWS
     for shape in [(1, 64), (2, 1, 64), (n, 64)]:  # a decode step's rows: one per batch row
         x = jnp.asarray(rng.normal(size=shape), jnp.bfloat16)
@@ -79,7 +82,45 @@ def test_int8_gemv_is_a_multiply_reduce_equal_to_the_reference():
         )
     x = jnp.asarray(rng.normal(size=(n + 1, 64)), jnp.bfloat16)
     assert "dot_general" in {e.primitive.name for e in jax.make_jaxpr(gemv)(x).jaxpr.eqns}
-    np.testing.assert_array_equal(np.asarray(gemv(x)), np.asarray(dot(x)))
+    np.testing.assert_allclose(
+        np.asarray(gemv(x), np.float32), np.asarray(dot(x), np.float32), rtol=8e-3, atol=1e-5
+    )
+    np.testing.assert_allclose(
+        np.asarray(gemv(x), np.float64),
+        np.asarray(x, np.float64) @ (want_q * want_s),
+        rtol=8e-3,
+        atol=1e-5,
+    )
+
+
+@pytest.mark.parametrize("gemv", [False, True])
+def test_int8_concat_is_the_layers_side_by_side(gemv):
+    """`Int8Linear.concat` (fused q/k/v, gate/up): the joined kernel and scales are the
+    layers' own along the output axis, in the first layer's format, and its output is their
+    outputs concatenated; mixed formats or input sizes are refused."""
+    rng = np.random.default_rng(4)
+    ws = [rng.normal(0, 0.02, (32, n)).astype(np.float32) for n in (8, 4, 12)]
+    layers = [
+        quant.Int8Linear(*quant.quantize_int8(jnp.asarray(w)), dtype="float32", gemv=gemv)
+        for w in ws
+    ]
+    joined = quant.Int8Linear.concat(layers)
+    assert joined.gemv == gemv and (joined.in_features, joined.out_features) == (32, 24)
+    want = [np_quantize(w) for w in ws]
+    np.testing.assert_array_equal(
+        np.asarray(joined.kernel_in_out()), np.concatenate([q for q, _ in want], -1)
+    )
+    np.testing.assert_allclose(
+        np.asarray(joined.scale[...]), np.concatenate([s for _, s in want]), rtol=1e-7
+    )
+    x = jnp.asarray(rng.normal(size=(3, 32)), jnp.float32)
+    ref = np.asarray(x, np.float64) @ np.concatenate([q * s for q, s in want], -1)
+    np.testing.assert_allclose(np.asarray(joined(x)), ref, rtol=1e-5, atol=1e-6)
+    other = quant.Int8Linear(
+        *quant.quantize_int8(jnp.asarray(ws[0])), dtype="float32", gemv=not gemv
+    )
+    with pytest.raises(ValueError, match="one format and input size"):
+        quant.Int8Linear.concat([layers[0], other])
 
 
 def test_stacked_kernels_get_per_layer_scales():
@@ -207,8 +248,13 @@ def test_policy_quantize_option(tok, fmt):
     pol = Policy(model, tok, stats, prompt_len=24, quantize=fmt)
     flat = dict(nnx.to_flat_state(pol.state))
     q = flat[("llm", "layers", 0, "mlp", "gate_up_proj", "kernel")][...]
-    assert q.dtype == jnp.int8 and q.shape[1] == 2 * cfg.llm_config.intermediate_size
-    assert flat[("llm", "layers", 0, "mlp", "gate_up_proj", "scale")][...].shape == (q.shape[1],)
+    out = 2 * cfg.llm_config.intermediate_size
+    assert q.dtype == jnp.int8 and q.shape == (
+        (out, cfg.llm_config.hidden_size)
+        if fmt == "int8-gemv"
+        else (cfg.llm_config.hidden_size, out)
+    )
+    assert flat[("llm", "layers", 0, "mlp", "gate_up_proj", "scale")][...].shape == (out,)
     assert all(
         m.gemv == (fmt == "int8-gemv")
         for _, m in nnx.iter_modules(nnx.merge(pol.graphdef, pol.state).llm)

@@ -633,14 +633,11 @@ def fuse_projections(llm: Llama) -> Llama:
                     f"{part} has {[type(m).__name__ for m in layers]} (merge LoRA "
                     "first)"
                 )
-            kernel = jnp.concatenate([m.kernel[...] for m in layers], axis=-1)
             first = layers[0]
-            if kinds == {quant.Int8Linear}:  # per-output-channel scales concatenate as well
-                scale = jnp.concatenate([m.scale[...] for m in layers], axis=-1)
-                linear = quant.Int8Linear(
-                    kernel, scale, dtype=first.dtype, preferred_element_type=first.out_dtype
-                )
+            if kinds == {quant.Int8Linear}:
+                linear = quant.Int8Linear.concat(layers)
             else:
+                kernel = jnp.concatenate([m.kernel[...] for m in layers], axis=-1)
                 linear = nnx.eval_shape(
                     lambda f=first, k=kernel: nnx.Linear(
                         f.in_features,

@@ -16,8 +16,11 @@ Two formats, the same weights: `int8` leaves that matmul to XLA, whose GPU GEMMs
 the whole int8 kernel to bf16 in memory first (then the layer reads more bytes than in bf16);
 `int8-gemv` computes a matmul of at most `GEMV_MAX_ROWS` rows (a batch-1 decode step) as an
 elementwise product and a sum over the input axis, one reduction fusion that reads each int8
-weight once, and larger ones as `int8` does. The products are exact in float32 (bf16 x int8
-has at most 16 significant bits), so both sum the same terms, in different orders.
+weight once, and larger ones as a matmul. `int8-gemv` keeps its kernel transposed, `(out,
+in)`, so that sum runs along contiguous memory (a row reduction: each thread reads a run of
+bytes; over the `(in, out)` layout a GPU thread reads one byte per row). The products are
+exact in float32 (bf16 x int8 has at most 16 significant bits), so both formats sum the same
+terms, in different orders.
 
 Inference only: `quantize_linears(module)` swaps the `nnx.Linear`s of a module tree for
 `Int8Linear`s in place; `quantized(vla)` gives a copy of a VLA whose LLM runs int8 weights
@@ -66,7 +69,8 @@ def quantize_int8(w: jax.Array) -> tuple[jax.Array, jax.Array]:
 def int8_matmul(
     x: jax.Array, q: jax.Array, scale: jax.Array, dtype, out_dtype=None, gemv: bool = False
 ) -> jax.Array:
-    """`x (..., in) @ (q (in, out) * scale (out,))` computed as `(x @ q) * scale`.
+    """`x (..., in) @ (q (in, out) * scale (out,))` computed as `(x @ q) * scale`; with
+    `gemv`, q is the transposed `(out, in)` kernel.
 
     The matmul runs in `dtype` (q converted inside it) with a float32 accumulator; the
     result is cast to `out_dtype` (default `dtype`). With `gemv` and at most
@@ -75,17 +79,19 @@ def int8_matmul(
     dtype = jnp.dtype(dtype)
     xd = x.astype(dtype)
     if gemv and math.prod(x.shape[:-1]) <= GEMV_MAX_ROWS:
-        prod = xd.astype(jnp.float32)[..., :, None] * q.astype(jnp.float32)
-        y = jnp.sum(prod, axis=-2)
+        prod = xd.astype(jnp.float32)[..., None, :] * q.astype(jnp.float32)
+        y = jnp.sum(prod, axis=-1)
     else:
-        y = jnp.einsum("...i,io->...o", xd, q.astype(dtype), preferred_element_type=jnp.float32)
+        spec = "...i,oi->...o" if gemv else "...i,io->...o"
+        y = jnp.einsum(spec, xd, q.astype(dtype), preferred_element_type=jnp.float32)
     return (y * scale.astype(jnp.float32)).astype(out_dtype or dtype)
 
 
 class Int8Linear(nnx.Module):
     """A bias-free `nnx.Linear` with int8 weights: `kernel (in, out) int8` and `scale
     (out,) float32` (with a leading layer axis when stacked by `scan_layers`); `gemv`: few-row
-    matmuls as `int8_matmul`'s multiply-reduce (the `int8-gemv` format)."""
+    matmuls as `int8_matmul`'s multiply-reduce (the `int8-gemv` format), the kernel stored
+    transposed, `(out, in)`. The constructor takes `(in, out)` either way."""
 
     def __init__(
         self,
@@ -96,9 +102,9 @@ class Int8Linear(nnx.Module):
         preferred_element_type=None,
         gemv: bool = False,
     ):
-        self.kernel = Int8Weight(kernel)
-        self.scale = Int8Weight(scale)
         self.in_features, self.out_features = kernel.shape[-2], kernel.shape[-1]
+        self.kernel = Int8Weight(jnp.swapaxes(kernel, -1, -2) if gemv else kernel)
+        self.scale = Int8Weight(scale)
         self.dtype = jnp.dtype(dtype)
         self.out_dtype = preferred_element_type
         self.gemv = gemv
@@ -124,10 +130,34 @@ class Int8Linear(nnx.Module):
             x, self.kernel[...], self.scale[...], self.dtype, self.out_dtype, self.gemv
         )
 
+    def kernel_in_out(self) -> jax.Array:
+        """The int8 kernel as `(..., in, out)`, whatever its stored layout."""
+        k = self.kernel[...]
+        return jnp.swapaxes(k, -1, -2) if self.gemv else k
+
     def columns(self, x: jax.Array, lo: int, hi: int) -> jax.Array:
         """The output columns `[lo, hi)` only (reads those weight columns only)."""
-        k, s = self.kernel[..., lo:hi], self.scale[..., lo:hi]
+        k = self.kernel[..., lo:hi, :] if self.gemv else self.kernel[..., lo:hi]
+        s = self.scale[..., lo:hi]
         return int8_matmul(x, k, s, self.dtype, self.out_dtype, self.gemv)
+
+    @classmethod
+    def concat(cls, layers: Sequence[Int8Linear]) -> Int8Linear:
+        """One layer computing `layers`' outputs side by side (their output axes joined), in
+        the first one's format; the per-output-channel scales join as well."""
+        first = layers[0]
+        if any(m.gemv != first.gemv or m.in_features != first.in_features for m in layers):
+            raise ValueError(
+                "Int8Linear.concat needs one format and input size; got "
+                f"{[(m.in_features, m.gemv) for m in layers]}"
+            )
+        return cls(
+            jnp.concatenate([m.kernel_in_out() for m in layers], axis=-1),
+            jnp.concatenate([m.scale[...] for m in layers], axis=-1),
+            dtype=first.dtype,
+            preferred_element_type=first.out_dtype,
+            gemv=first.gemv,
+        )
 
 
 def linear_columns(layer: nnx.Module, x: jax.Array, lo: int, hi: int) -> jax.Array:
