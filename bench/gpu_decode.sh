@@ -10,16 +10,17 @@
 #   STAGES="$SECOND" bash bench/gpu_decode.sh   the rest (the names below)
 # STAGES="a b" runs only those:
 #   bandwidth     the device's read bandwidth (what every row's memory floor divides by)
-#   par_oat       oat, parallel head, K = 8, batches 1, 8, 64
 #   ar_oat        oat, 7 greedy tokens, bf16 then int8 weights (XLA's matmul, then int8-gemv's
 #                 multiply-reduce), batch 1, each traced for 2 more calls: the rows'
 #                 'profile' says where the device time goes
+#   l1_oat        oat, the L1-regression head, K = 8, batches 1, 64
+#   l1_oat_step   l1_oat with one query position per timestep (--action_positions=per_step)
+#   par_oat       oat, parallel head, K = 8, batches 1, 8, 64
 #   ar_oat64      ar_oat at batch 64: int8's token agreement with bf16 over 448 tokens
 #   par_patches   patches (256 visual tokens), parallel head, K = 8, batches 1, 8, 64
 #   ar_patches    patches, 7 greedy tokens, bf16, batches 1, 64
 #   par_oat_k1    oat, parallel head, K = 1, batches 1, 64
 #   ar_oat_apart  ar_oat's bf16 row with q/k/v and gate/up apart (the policy fuses them)
-#   l1_oat        oat, the L1-regression head, K = 8, batches 1, 64
 # The training A/B, not run by default, a call of its own (STAGES="train_scan train_unrolled"
 # BUDGET=560; the peers: STAGES="peer16 peer256" BUDGET=300):
 #   train_scan, train_unrolled   the 7B oat LoRA step at batch 32, the stacked layers (the
@@ -35,8 +36,8 @@
 #     --iters=1 --window=1 --fast_compile=true" PEER_ARGS="--preset=cpu-smoke --no_peft \
 #     --batches=2" BW_BYTES=$((64 << 20)) STAGES="..." OUT=/tmp/smoke bash bench/gpu_decode.sh
 set -u
-FIRST="bandwidth par_oat ar_oat ar_oat64"
-SECOND="bandwidth par_patches ar_patches par_oat_k1 ar_oat_apart l1_oat"
+FIRST="bandwidth ar_oat l1_oat l1_oat_step par_oat ar_oat64"
+SECOND="bandwidth par_patches ar_patches par_oat_k1 ar_oat_apart"
 STAGES=${STAGES:-$FIRST}
 BUDGET=${BUDGET:-560}
 source "$(dirname "$0")/gpu_stage.sh"
@@ -49,14 +50,21 @@ stage bandwidth "$(cap 40)" python -c "
 from bench.latency import read_bandwidth
 print(f'read bandwidth {read_bandwidth($BW_BYTES) / 1e12:.3f} TB/s')"
 # In priority order: a stage that would start past the budget is skipped.
-# Goals: one chunk of 8 at batch 1 <= 15 ms (floor 6.0 ms), >= 5,000 actions/s at batch 64.
-stage par_oat "$(cap 170)" $LAT --tokenizers=oat --action_head=parallel --action_chunk=8 \
-  --batches=1,8,64 --out="$OUT/latency_par.jsonl" ${LAT_ARGS:-}
 # Batch-1 goals: bf16 <= 40 ms (floor 38.4 ms at 2.40 TB/s), int8 <= 25 ms (floor 19.6).
 stage ar_oat "$(cap 170)" $LAT --tokenizers=oat --action_head=tokens \
   --quantize=none,int8,int8-gemv \
   --batches=1 --profile_calls=2 --profile_dir=/tmp/trace_ar_oat \
   --out="$OUT/latency_ar.jsonl" ${LAT_ARGS:-}
+# The l1 head (OFT's: K x 7 query positions), K = 8.
+stage l1_oat "$(cap 110)" $LAT --tokenizers=oat --action_head=l1 --action_chunk=8 \
+  --batches=1,64 --out="$OUT/latency_l1.jsonl" ${LAT_ARGS:-}
+# The l1 head with one query per timestep (K positions, not K x 7): the LLM's rows per
+# sample fall from about 100 to about 50, what batch 64's compute-bound rate scales with.
+stage l1_oat_step "$(cap 110)" $LAT --tokenizers=oat --action_head=l1 --action_chunk=8 \
+  --action_positions=per_step --batches=1,64 --out="$OUT/latency_l1.jsonl" ${LAT_ARGS:-}
+# Goals: one chunk of 8 at batch 1 <= 15 ms (floor 6.0 ms), >= 5,000 actions/s at batch 64.
+stage par_oat "$(cap 170)" $LAT --tokenizers=oat --action_head=parallel --action_chunk=8 \
+  --batches=1,8,64 --out="$OUT/latency_par.jsonl" ${LAT_ARGS:-}
 # int8's token agreement over a held-out batch of 64 (448 tokens), and AR actions/s there.
 stage ar_oat64 "$(cap 150)" $LAT --tokenizers=oat --action_head=tokens --quantize=none,int8 \
   --batches=64 --out="$OUT/latency_ar.jsonl" ${LAT_ARGS:-}
@@ -69,8 +77,6 @@ stage par_oat_k1 "$(cap 120)" $LAT --tokenizers=oat --action_head=parallel --act
 # The A/B of the policy's fused q/k/v and gate/up (ar_oat's bf16 row) against them apart.
 stage ar_oat_apart "$(cap 110)" $LAT --tokenizers=oat --action_head=tokens --batches=1 \
   --fuse_projections=false --out="$OUT/latency_ar.jsonl" ${LAT_ARGS:-}
-stage l1_oat "$(cap 110)" $LAT --tokenizers=oat --action_head=l1 --action_chunk=8 \
-  --batches=1,64 --out="$OUT/latency_l1.jsonl" ${LAT_ARGS:-}
 
 # The training A/B (and the peer beside it), for a call of its own.
 TT="python -m bench.train_throughput --isolate=false --time_budget_s=0 --parallel_compile=6"

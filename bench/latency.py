@@ -11,8 +11,9 @@ apart with `--fuse_projections=false`): ViT(s) + visual tokens + projector, then
 - `tokens` (OpenVLA): prefill + 6 cached greedy decode steps (constrained to the 256 action
   ids) + de-tokenisation: one action per call;
 - `parallel` / `l1` / `flow` (`models/action_heads.py`, OpenVLA-OFT's and pi0's): one forward
-  pass over the prompt and K*7 action queries, then the LM head's argmax (or the L1 MLP, or
-  the flow MLP's Euler steps): K actions per call, one row per `--action_chunk` K.
+  pass over the prompt and K*7 action queries (K with `--action_positions=per_step`, l1 and
+  flow only), then the LM head's argmax (or the L1 MLP, or the flow MLP's Euler steps): K
+  actions per call, one row per `--action_chunk` K.
 
 `--quantize=int8` runs the LLM's linears on int8 weights (`models/quant.py`); its rows follow
 the bf16 rows of the same configuration, in the same process, and carry `agree_bf16`: the
@@ -221,6 +222,7 @@ def prepare(
         tokenizer=name,
         action_head=variant.head,
         chunk=variant.chunk,
+        positions=cfg.action_positions,
         quantize=variant.quantize or "bf16",
         visual_tokens=model_abs.num_visual_tokens,
         decode=("unrolled" if unroll_decode else "scan") if variant.head == "tokens" else "-",
@@ -405,7 +407,8 @@ def table(rows: list[dict]) -> str:
         [
             [
                 r["tokenizer"],
-                r.get("action_head", "tokens"),
+                r.get("action_head", "tokens")
+                + ("/per_step" if r.get("positions") == "per_step" else ""),
                 r.get("chunk", 1),
                 r.get("quantize", "bf16"),
                 r["batch"],
@@ -440,6 +443,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--action_chunk",
         default="8",
         help="comma list of K for the chunked heads (tokens is always K=1)",
+    )
+    p.add_argument(
+        "--action_positions",
+        default="per_dim",
+        choices=["per_dim", "per_step"],
+        help="the l1 / flow heads' query positions: K*7 (per_dim, OFT's) or K (per_step)",
     )
     p.add_argument(
         "--quantize",
@@ -522,6 +531,7 @@ def main(argv=None) -> list[dict]:
                 scan_layers=a.scan_layers,
                 action_head=head,
                 action_chunk=chunk,
+                action_positions=a.action_positions if head in ("l1", "flow") else "per_dim",
             )
             t0 = time.perf_counter()
             state = random_state(cfg)

@@ -45,6 +45,9 @@ def base() -> ml_collections.ConfigDict:
     # (K x 7 tokens, one pass) | 'l1' (regression) | 'flow'
     # (flow matching): HEADS
     m.action_chunk = 1  # K actions per forward pass (1 for 'tokens')
+    # query positions of a chunked head: 'per_dim' (K x 7, OFT's) | 'per_step' (K: 'l1' and
+    # 'flow' only, 48 fewer LLM positions at K = 8)
+    m.action_positions = "per_dim"
     m.proprio = False  # a projected proprio token (ee_pos + gripper state)
     m.proprio_dim = 5  # its width: the simulator's 3 + 2 (LIBERO's OFT state: 8)
     m.wrist_tokens = "none"  # the wrist camera's tokens: 'none' | 'patches' (all of its
@@ -143,6 +146,7 @@ HEADS = {
     "l1": _head("l1", 8, True),  # L1 regression on 8 x 7, + proprio (OFT's)
     "flow": _head("flow", 8, True),  # flow matching on 8 x 7 (pi0's), + proprio
     "no_proprio": lambda c: setattr(c.model, "proprio", False),
+    "per_step": lambda c: setattr(c.model, "action_positions", "per_step"),  # K queries
 }
 
 

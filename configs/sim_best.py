@@ -27,7 +27,8 @@ Variants: every ablation of `common.ABLATIONS` (`:patches` is the 256-patch base
 this same recipe, `:single`, `:objects_only`, `:attnpool`, `:grid5`, `:slots15`, `:batch3x`)
 and the heads of `common.HEADS` (`:tokens` = the paper's autoregressive tokens, no chunk,
 no proprio; `:parallel` = K x 7 action tokens decoded in one pass; `:flow` = flow matching
-on the same positions; `:no_proprio`).
+on the same positions; `:no_proprio`; `:per_step` = one query position per action
+timestep instead of per action dimension, 8 LLM positions instead of 56).
 
 Expect (one H200, 2026-12-24, seed 0, docs/results.md "The chunked recipe"): 12,000 steps
 at batch 64 on 50 demos per task in 8 minutes of training (27 steps/s, 1,747 samples/s,

@@ -231,3 +231,68 @@ def test_bad_head_configs_are_named():
         H.check_head("tokens", 1, True)
     with pytest.raises(ValueError, match="action_head"):
         H.check_head("mlp", 1, False)
+    with pytest.raises(ValueError, match="action_positions must be one of"):
+        H.check_head("l1", 4, False, "per_token")
+    with pytest.raises(ValueError, match="'per_step' is for the 'l1' and 'flow' heads"):
+        H.check_head("parallel", 4, False, "per_step")
+
+
+@pytest.mark.parametrize("head", ["l1", "flow"])
+def test_per_step_queries_are_one_position_per_timestep(head):
+    """`action_positions='per_step'`: K query positions, each timestep's MLP input its one
+    hidden state (the numpy float64 MLP on `hidden` as `(B, K, D)`), against 'per_dim''s
+    K*A positions; the forward over the LLM gives K hidden states, the block after the
+    prefix, in the same attention layout."""
+    llm, tok = _tiny()
+    d = llm.cfg.hidden_size
+    step = H.ChunkHead(head, K, AD, d, positions="per_step", rngs=nnx.Rngs(2))
+    dims = H.ChunkHead(head, K, AD, d, rngs=nnx.Rngs(2))
+    assert (step.n_queries, dims.n_queries) == (K, K * AD)
+    assert step.queries.embedding[...].shape == (K, d)
+    net = step.l1 if head == "l1" else step.flow.net
+    assert net.fc_in.kernel[...].shape[0] == d + (0 if head == "l1" else AD + H.TIME_DIM)
+    rng = np.random.default_rng(5)
+    prefix = jnp.asarray(rng.normal(size=(2, 6, d)).astype(np.float32))
+    valid = jnp.asarray(np.array([[0, 1, 1, 1, 1, 1], [1] * 6], bool))
+    hidden = step.hidden(llm, prefix, valid)
+    assert hidden.shape == (2, K, d)
+    # the same LLM call, assembled here: prefix + the K queries, block mask, positions
+    embeds = jnp.concatenate([prefix, step.queries(2, prefix.dtype)], 1)
+    full = llm(
+        embeds,
+        H.block_positions(valid, K),
+        mask=H.action_block_mask(valid, K),
+        return_hidden=True,
+    )
+    np.testing.assert_allclose(np.asarray(hidden), np.asarray(full[:, -K:]), rtol=1e-5, atol=1e-6)
+    if head == "l1":
+        want = _mlp64(step.l1, np.asarray(hidden, np.float64))
+        np.testing.assert_allclose(np.asarray(step.l1(hidden)), want, rtol=1e-4, atol=1e-5)
+        target = rng.uniform(-1, 1, size=(2, K, AD)).astype(np.float32)
+        loss, _ = step.loss(llm, hidden, jnp.asarray(target), tok)
+        np.testing.assert_allclose(float(loss), np.abs(want - target).mean(), rtol=1e-4)
+    else:
+        pred = step.predict(llm, hidden, tok)
+        assert pred.shape == (2, K, AD) and np.all(np.abs(np.asarray(pred)) <= 1)
+
+
+def test_flops_and_sequence_count_the_query_positions_of_each_layout():
+    """The LLM's sequence in the FLOP table: text + visual + proprio + K*A queries
+    ('per_dim') or K ('per_step'), K = 8, A = 7 by hand; `num_action_positions` is 0 for
+    OpenVLA's tokens."""
+    from oat_jax.models import vla as vla_lib
+    from oat_jax.train import flops
+
+    def cfg(**kw):
+        return vla_lib.VLAConfig(
+            vision="vit-tiny-test", image_size=64, llm="llama-tiny-test", vocab_size=320, **kw
+        )
+
+    dims = cfg(action_head="l1", action_chunk=8, proprio=True)
+    step = cfg(action_head="l1", action_chunk=8, proprio=True, action_positions="per_step")
+    assert (dims.num_action_positions, step.num_action_positions) == (56, 8)
+    assert cfg().num_action_positions == 0
+    for c, n in ((dims, 56), (step, 8)):
+        comps, over = flops.vla_components(c, 20, 16)
+        llm = next(x for x in comps if x.prefix == "llm")
+        assert llm.tokens == 20 + 16 + 1 + n and over["llm/lm_head"] == 0

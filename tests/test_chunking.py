@@ -167,7 +167,7 @@ def test_loader_samples_carry_chunks_prompt_rows_and_normalised_proprio(tmp_path
         np.testing.assert_allclose(s["proprio"], ref, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("head", ["parallel", "l1", "flow"])
+@pytest.mark.parametrize("head", ["parallel", "l1", "flow", "l1:per_step"])
 def test_tiny_train_of_each_chunked_head_runs_and_its_policy_returns_chunks(tmp_path, head):
     import train_testlib as tl
 
@@ -177,7 +177,9 @@ def test_tiny_train_of_each_chunked_head_runs_and_its_policy_returns_chunks(tmp_
 
     root = _write_proprio_dataset(str(tmp_path / "data"))
     c = tl.tiny_config(root, steps=3, ckpt_every=3, batch_size=4)
+    head, _, positions = head.partition(":")
     c.model.action_head, c.model.action_chunk, c.model.proprio = head, 3, True
+    c.model.action_positions = positions or "per_dim"
     if head == "l1":  # sim_best's input path: crop augmentation and oracle masks in the step
         c.data.image_aug = c.data.device_transforms = True
     last = loop.train(c, str(tmp_path / "run"))

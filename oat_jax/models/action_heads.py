@@ -23,7 +23,12 @@ receding-horizon executor.
 Sequence of the chunked heads (one fixed layout for training and inference, so the action
 block sits at the same slots in both)::
 
-    [PAD]... [BOS] visual(V) prompt | proprio (optional, 1) | queries (K*A)
+    [PAD]... [BOS] visual(V) prompt | proprio (optional, 1) | queries (K*A, or K)
+
+`action_positions` sets the queries: 'per_dim' (OpenVLA-OFT's), one per action dimension,
+K*A; 'per_step' (pi0's layout), one per timestep, K, whose hidden state the 'l1' / 'flow'
+MLP reads alone: K*(A-1) fewer LLM positions (48 of 56 for K = 8), and the LLM's cost per
+sample falls with them. 'parallel' needs a token per dimension, so 'per_dim' only.
 
 The prompt is the left-padded inference row (`Tokenizer.inference_tokens`); the proprio
 token is `ProprioProjector` of the normalised `(ee_pos, gripper_state)` vector.
@@ -47,16 +52,26 @@ from flax import nnx
 
 ACTION_HEADS = ("tokens", "parallel", "l1", "flow")
 CHUNKED_HEADS = ("parallel", "l1", "flow")
+ACTION_POSITIONS = ("per_dim", "per_step")
 FLOW_STEPS = 10  # Euler steps of the flow head's sampler (pi0's)
 TIME_DIM = 32  # sinusoidal features of the flow time
 PROPRIO_DIM = 5  # ee_pos (3) + gripper_state (2 finger positions): sim/env.State, obs/*
 _INIT = nnx.initializers.normal(0.02)
 
 
-def check_head(head: str, chunk: int, proprio: bool) -> None:
+def check_head(head: str, chunk: int, proprio: bool, positions: str = "per_dim") -> None:
     """Raises ValueError (one line, naming the value) for an unsupported combination."""
     if head not in ACTION_HEADS:
         raise ValueError(f"model.action_head must be one of {ACTION_HEADS}; got {head!r}")
+    if positions not in ACTION_POSITIONS:
+        raise ValueError(
+            f"model.action_positions must be one of {ACTION_POSITIONS}; got {positions!r}"
+        )
+    if positions == "per_step" and head not in ("l1", "flow"):
+        raise ValueError(
+            f"model.action_positions='per_step' is for the 'l1' and 'flow' heads; "
+            f"'{head}' reads one token per action dimension ('per_dim')"
+        )
     if chunk < 1:
         raise ValueError(f"model.action_chunk must be >= 1; got {chunk}")
     if head == "tokens" and chunk != 1:
@@ -69,6 +84,11 @@ def check_head(head: str, chunk: int, proprio: bool) -> None:
             "model.proprio=True needs a chunked head (action_head='parallel', "
             "'l1' or 'flow'); OpenVLA's token layout has no proprio slot"
         )
+
+
+def positions_per_step(positions: str, action_dim: int) -> int:
+    """Query positions per action timestep: A for 'per_dim', 1 for 'per_step'."""
+    return action_dim if positions == "per_dim" else 1
 
 
 # ---------------------------------------------------------------------------- the mask
@@ -135,9 +155,10 @@ class _ResBlock(nnx.Module):
 
 
 class L1Head(nnx.Module):
-    """OFT's `L1RegressionActionHead` (an `MLPResNet`): each timestep's A hidden states,
-    concatenated `(B, K, A*D)` -> LayerNorm, Linear, ReLU, `blocks` residual blocks,
-    LayerNorm, Linear -> `(B, K, A)` normalised actions (float32)."""
+    """OFT's `L1RegressionActionHead` (an `MLPResNet`): each timestep's `per_step` hidden
+    states (A by default), concatenated `(B, K, per_step*D)` -> LayerNorm, Linear, ReLU,
+    `blocks` residual blocks, LayerNorm, Linear -> `(B, K, A)` normalised actions
+    (float32)."""
 
     def __init__(
         self,
@@ -146,6 +167,7 @@ class L1Head(nnx.Module):
         hidden: int,
         blocks: int = 2,
         *,
+        per_step: int | None = None,
         extra: int = 0,
         dtype="float32",
         param_dtype="float32",
@@ -153,7 +175,8 @@ class L1Head(nnx.Module):
     ):
         kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         self.action_dim = action_dim
-        n_in = dim * action_dim + extra
+        self.per_step = per_step or action_dim
+        n_in = dim * self.per_step + extra
         self.norm_in = nnx.LayerNorm(n_in, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         self.fc_in = nnx.Linear(n_in, hidden, **kw)
         self.blocks = nnx.List([_ResBlock(hidden, **kw) for _ in range(blocks)])
@@ -161,12 +184,12 @@ class L1Head(nnx.Module):
         self.fc_out = nnx.Linear(hidden, action_dim, **kw)
 
     def __call__(self, hidden: jax.Array, extra: jax.Array | None = None) -> jax.Array:
-        """`(B, K*A, D)` hidden states of the action positions (+ `extra (B, K, E)` per
-        timestep, the `extra` inputs it was built for) -> `(B, K, A)` float32."""
+        """`(B, K*per_step, D)` hidden states of the action positions (+ `extra (B, K, E)`
+        per timestep, the `extra` inputs it was built for) -> `(B, K, A)` float32."""
         b, n, d = hidden.shape
-        if n % self.action_dim:
-            raise ValueError(f"{n} action positions do not split into {self.action_dim}-d actions")
-        x = hidden.reshape(b, n // self.action_dim, self.action_dim * d)
+        if n % self.per_step:
+            raise ValueError(f"{n} action positions do not split into timesteps of {self.per_step}")
+        x = hidden.reshape(b, n // self.per_step, self.per_step * d)
         if extra is not None:
             x = jnp.concatenate([x, extra.astype(x.dtype)], axis=-1)
         x = jax.nn.relu(self.fc_in(self.norm_in(x)))
@@ -200,6 +223,7 @@ class FlowHead(nnx.Module):
         hidden: int,
         steps: int = FLOW_STEPS,
         *,
+        per_step: int | None = None,
         dtype="float32",
         param_dtype="float32",
         rngs: nnx.Rngs,
@@ -208,6 +232,7 @@ class FlowHead(nnx.Module):
             dim,
             action_dim,
             hidden,
+            per_step=per_step,
             extra=action_dim + TIME_DIM,
             dtype=dtype,
             param_dtype=param_dtype,
@@ -254,9 +279,9 @@ def block_positions(prefix_valid: jax.Array, n_block: int) -> jax.Array:
 class ChunkHead(nnx.Module):
     """The chunked heads' own parameters and their forward over an LLM.
 
-    queries: K*A learned query embeddings; proprio: `ProprioProjector` (model.proprio);
-    l1: `L1Head` ('l1' only); flow: `FlowHead` ('flow' only). 'parallel' reads the LLM's
-    own LM head.
+    queries: K*A (or, 'per_step', K) learned query embeddings; proprio: `ProprioProjector`
+    (model.proprio); l1: `L1Head` ('l1' only); flow: `FlowHead` ('flow' only). 'parallel'
+    reads the LLM's own LM head.
     """
 
     def __init__(
@@ -267,39 +292,36 @@ class ChunkHead(nnx.Module):
         dim: int,
         *,
         proprio_dim: int = 0,
+        positions: str = "per_dim",
         dtype="float32",
         param_dtype="float32",
         rngs: nnx.Rngs,
     ):
-        check_head(head, chunk, proprio_dim > 0)
+        check_head(head, chunk, proprio_dim > 0, positions)
         if head not in CHUNKED_HEADS:
             raise ValueError(f"ChunkHead is for {CHUNKED_HEADS}; got {head!r}")
         self.head, self.chunk, self.action_dim = head, chunk, action_dim
-        self.queries = QueryEmbeddings(chunk * action_dim, dim, param_dtype=param_dtype, rngs=rngs)
+        self.per_step = positions_per_step(positions, action_dim)
+        self.queries = QueryEmbeddings(
+            chunk * self.per_step, dim, param_dtype=param_dtype, rngs=rngs
+        )
         self.proprio = (
             ProprioProjector(proprio_dim, dim, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
             if proprio_dim
             else None
         )
-        self.l1 = (
-            L1Head(dim, action_dim, dim, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
-            if head == "l1"
-            else None
-        )
-        self.flow = (
-            FlowHead(dim, action_dim, dim, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
-            if head == "flow"
-            else None
-        )
+        kw = dict(per_step=self.per_step, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.l1 = L1Head(dim, action_dim, dim, **kw) if head == "l1" else None
+        self.flow = FlowHead(dim, action_dim, dim, **kw) if head == "flow" else None
 
     @property
     def n_queries(self) -> int:
-        return self.chunk * self.action_dim
+        return self.chunk * self.per_step
 
     def hidden(
         self, llm, prefix: jax.Array, prefix_valid: jax.Array, proprio: jax.Array | None = None
     ) -> jax.Array:
-        """Final-normed hidden states `(B, K*A, D)` of the action positions.
+        """Final-normed hidden states `(B, n_queries, D)` of the action positions.
 
         prefix `(B, T, D)` embeddings ([PAD]... [BOS] visual prompt), prefix_valid `(B, T)`;
         proprio `(B, P)` normalised (needed iff the head has a projector).
@@ -463,6 +485,8 @@ def chunk_action(
 __all__ = [
     "ACTION_HEADS",
     "CHUNKED_HEADS",
+    "ACTION_POSITIONS",
+    "positions_per_step",
     "PROPRIO_DIM",
     "check_head",
     "action_block_mask",

@@ -134,7 +134,7 @@ def vla_stage(config, tokenizer, norm_stats: actions_lib.NormStats) -> Stage:
     v = nnx.eval_shape(lambda: vla_lib.VLA(vcfg, rngs=nnx.Rngs(0))).num_visual_tokens
     tokens = config.tokenizer.max_len + v
     if vcfg.action_head != "tokens":  # the query block (+ the proprio token)
-        tokens += vcfg.action_chunk * vcfg.action_dim + int(vcfg.proprio)
+        tokens += vcfg.num_action_positions + int(vcfg.proprio)
         loss_fn = chunk_loss_fn
     return Stage(model_fn, loss_fn, trainable, tokens, vla_config=vcfg, num_visual_tokens=v)
 

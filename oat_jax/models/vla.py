@@ -83,12 +83,24 @@ class VLAConfig:
     lora_vision: bool = True  # OpenVLA's all-linear LoRA covers the ViTs too
     action_head: str = "tokens"  # 'tokens' (OpenVLA) | 'parallel' | 'l1' | 'flow'
     action_chunk: int = 1  # K actions per forward pass (chunked heads)
+    action_positions: str = "per_dim"  # 'per_dim' (K*A queries, OFT) | 'per_step' (K)
     proprio: bool = False  # a projected proprio token (chunked heads)
     proprio_dim: int = heads_lib.PROPRIO_DIM
     wrist_tokens: str = "none"  # 'none' | 'patches' | 'pool<g>': the wrist camera's tokens
 
     def __post_init__(self):
-        heads_lib.check_head(self.action_head, self.action_chunk, self.proprio)
+        heads_lib.check_head(
+            self.action_head, self.action_chunk, self.proprio, self.action_positions
+        )
+
+    @property
+    def num_action_positions(self) -> int:
+        """LLM positions of a chunked head's query block (0 for 'tokens'), without the
+        proprio token."""
+        if self.action_head not in heads_lib.CHUNKED_HEADS:
+            return 0
+        per = heads_lib.positions_per_step(self.action_positions, self.action_dim)
+        return self.action_chunk * per
 
     @property
     def num_wrist_tokens(self) -> int:
@@ -186,6 +198,7 @@ class VLA(nnx.Module):
                 cfg.action_dim,
                 lcfg.hidden_size,
                 proprio_dim=cfg.proprio_dim if cfg.proprio else 0,
+                positions=cfg.action_positions,
                 dtype=cfg.dtype,
                 param_dtype=cfg.param_dtype,
                 rngs=rngs,

@@ -143,8 +143,9 @@ def vla_components(
 ) -> tuple[list[Component], dict[str, int]]:
     """Components of `oat_jax.models.vla.VLA` and its overrides (patch embeddings, the LM
     head at the A + 1 predicted positions). A chunked head (`action_heads`) adds its
-    K*A query positions (+ the proprio token) to the LLM's sequence; the LM head then runs
-    at the K*A positions ('parallel') or not at all ('l1', whose MLP sees K rows).
+    query positions (K*A, or K with 'per_step'; + the proprio token) to the LLM's sequence;
+    the LM head then runs at the K*A positions ('parallel') or not at all ('l1', whose MLP
+    sees K rows).
 
     num_visual_tokens: V, the wrist camera's tokens included (`VLA.num_visual_tokens`). With
     `wrist_tokens` the featurizer runs a second time per sample (its components appear
@@ -156,7 +157,7 @@ def vla_components(
         comps = comps + comps
     lc = vla_cfg.llm_config
     chunked = vla_cfg.action_head != "tokens"
-    n_act = vla_cfg.action_chunk * vla_cfg.action_dim
+    n_act = vla_cfg.num_action_positions
     seq = text_len + num_visual_tokens + (n_act + int(vla_cfg.proprio) if chunked else 0)
     comps += [
         Component("visual_tokenizer", num_visual_tokens - n_wrist),
