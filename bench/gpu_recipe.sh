@@ -51,37 +51,32 @@ train_cmd() {  # the train.py command line of a job
 }
 
 set -- $JOBS
-FINISHED=()
-if [ $# -eq 1 ]; then
-  stage train "${TRAIN_S:-420}" bash -c "exec $(train_cmd "$1")"
-  if [ "$STAGE_RC" = 0 ]; then FINISHED=("$1"); fi
-else
-  # Several runs: each under the same cap, the first alone until the dataset is complete.
-  export XLA_PYTHON_CLIENT_PREALLOCATE=false
-  T0=$SECONDS; CAP=${TRAIN_S:-420}; PIDS=(); STARTED=()
-  for job in "$@"; do
-    if [ ${#PIDS[@]} -eq 1 ]; then
-      while [ ! -f "$DATA/dataset_info.json" ] && kill -0 "${PIDS[0]}" 2>/dev/null; do
-        sleep 2
-      done
-    fi
-    left=$((CAP - (SECONDS - T0)))
-    if [ "$left" -lt 1 ]; then
-      echo "train $(name_of "$job") skipped (no time left)" | tee -a "$LOG"; continue
-    fi
-    timeout -k "${GRACE:-30}" "$left" bash -c "exec $(train_cmd "$job")" \
-      > "$OUT/train_$(name_of "$job").log" 2>&1 &
-    PIDS+=($!); STARTED+=("$job")
-  done
-  for i in "${!PIDS[@]}"; do
-    wait "${PIDS[$i]}"; rc=$?; job=${STARTED[$i]}
-    { echo "== train $(name_of "$job")"; cat "$OUT/train_$(name_of "$job").log"; } \
-      >> "$OUT/stages.log"
-    rm -f "$OUT/train_$(name_of "$job").log"
-    echo "stage train $(name_of "$job") rc=$rc $((SECONDS - T0))s" | tee -a "$LOG"
-    if [ "$rc" = 0 ]; then FINISHED+=("$job"); fi
-  done
-fi
+# Every run under the same cap, the first alone until the dataset is complete; several runs
+# share the card, so none preallocates JAX's 75 % of it.
+if [ $# -gt 1 ]; then export XLA_PYTHON_CLIENT_PREALLOCATE=false; fi
+T0=$SECONDS; CAP=${TRAIN_S:-420}; PIDS=(); STARTED=(); FINISHED=()
+for job in "$@"; do
+  if [ ${#PIDS[@]} -eq 1 ]; then
+    while [ ! -f "$DATA/dataset_info.json" ] && kill -0 "${PIDS[0]}" 2>/dev/null; do
+      sleep 2
+    done
+  fi
+  left=$((CAP - (SECONDS - T0)))
+  if [ "$left" -lt 1 ]; then
+    echo "train $(name_of "$job") skipped (no time left)" | tee -a "$LOG"; continue
+  fi
+  timeout -k "${GRACE:-30}" "$left" bash -c "exec $(train_cmd "$job")" \
+    > "$OUT/train_$(name_of "$job").log" 2>&1 &
+  PIDS+=($!); STARTED+=("$job")
+done
+for i in "${!PIDS[@]}"; do
+  wait "${PIDS[$i]}"; rc=$?; job=${STARTED[$i]}
+  { echo "== train $(name_of "$job")"; cat "$OUT/train_$(name_of "$job").log"; } \
+    >> "$OUT/stages.log"
+  rm -f "$OUT/train_$(name_of "$job").log"
+  echo "stage train $(name_of "$job") rc=$rc $((SECONDS - T0))s" | tee -a "$LOG"
+  if [ "$rc" = 0 ]; then FINISHED+=("$job"); fi
+done
 for job in "$@"; do
   if [[ " ${FINISHED[*]:-} " != *" $job "* ]]; then  # capped (124) or failed: not final
     echo "$(name_of "$job"): training stopped before step $STEPS: run the same command again" \

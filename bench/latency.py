@@ -447,7 +447,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--action_positions",
         default="per_dim",
-        choices=["per_dim", "per_step"],
+        choices=heads_lib.ACTION_POSITIONS,
         help="the l1 / flow heads' query positions: K*7 (per_dim, OFT's) or K (per_step)",
     )
     p.add_argument(
@@ -531,7 +531,9 @@ def main(argv=None) -> list[dict]:
                 scan_layers=a.scan_layers,
                 action_head=head,
                 action_chunk=chunk,
-                action_positions=a.action_positions if head in ("l1", "flow") else "per_dim",
+                action_positions=(
+                    a.action_positions if head in heads_lib.PER_STEP_HEADS else "per_dim"
+                ),
             )
             t0 = time.perf_counter()
             state = random_state(cfg)

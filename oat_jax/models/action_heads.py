@@ -53,6 +53,7 @@ from flax import nnx
 ACTION_HEADS = ("tokens", "parallel", "l1", "flow")
 CHUNKED_HEADS = ("parallel", "l1", "flow")
 ACTION_POSITIONS = ("per_dim", "per_step")
+PER_STEP_HEADS = ("l1", "flow")  # the heads that read an MLP, not a token, per position
 FLOW_STEPS = 10  # Euler steps of the flow head's sampler (pi0's)
 TIME_DIM = 32  # sinusoidal features of the flow time
 PROPRIO_DIM = 5  # ee_pos (3) + gripper_state (2 finger positions): sim/env.State, obs/*
@@ -67,7 +68,7 @@ def check_head(head: str, chunk: int, proprio: bool, positions: str = "per_dim")
         raise ValueError(
             f"model.action_positions must be one of {ACTION_POSITIONS}; got {positions!r}"
         )
-    if positions == "per_step" and head not in ("l1", "flow"):
+    if positions == "per_step" and head not in PER_STEP_HEADS:
         raise ValueError(
             f"model.action_positions='per_step' is for the 'l1' and 'flow' heads; "
             f"'{head}' reads one token per action dimension ('per_dim')"
@@ -486,6 +487,7 @@ __all__ = [
     "ACTION_HEADS",
     "CHUNKED_HEADS",
     "ACTION_POSITIONS",
+    "PER_STEP_HEADS",
     "positions_per_step",
     "PROPRIO_DIM",
     "check_head",
