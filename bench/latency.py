@@ -448,7 +448,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--action_positions",
         default="per_dim",
         choices=heads_lib.ACTION_POSITIONS,
-        help="the l1 / flow heads' query positions: K*7 (per_dim, OFT's) or K (per_step)",
+        help=f"the {' / '.join(heads_lib.PER_STEP_HEADS)} heads' query positions: K*7 "
+        "(per_dim, OFT's) or K (per_step); the other heads keep per_dim",
     )
     p.add_argument(
         "--quantize",

@@ -70,7 +70,8 @@ def check_head(head: str, chunk: int, proprio: bool, positions: str = "per_dim")
         )
     if positions == "per_step" and head not in PER_STEP_HEADS:
         raise ValueError(
-            f"model.action_positions='per_step' is for the 'l1' and 'flow' heads; "
+            f"model.action_positions='per_step' is for the "
+            f"{' and '.join(repr(h) for h in PER_STEP_HEADS)} heads; "
             f"'{head}' reads one token per action dimension ('per_dim')"
         )
     if chunk < 1:
