@@ -16,7 +16,8 @@ connection per client):
 - throughput: `--clients` clients, each a thread with its own connection sending requests
   back to back for `--seconds`: requests per second, and that over the serial in-process
   calls' rate and over one client's serial round trips through the server (what the
-  server's batching adds).
+  server's batching adds); and the CPU it took: CPU ms per request in the server and in
+  the client threads, and the cores both kept busy (near the core count: CPU-bound).
 
 Without --checkpoint the model is configs/<--config>.py (default tiny) with 'patches' tokens
 (no helper models) and random weights (`random_checkpoint`). Prints one table; --out appends
@@ -242,10 +243,22 @@ def serial_client(
     return times, infer_ms, total_ms
 
 
+def cpu_seconds(pid: int | None = None) -> float:
+    """User + system CPU seconds of process `pid` (default: this one), all its threads."""
+    import psutil
+
+    t = psutil.Process(pid).cpu_times()
+    return t.user + t.system
+
+
 def concurrent_clients(
-    port: int, frame: int, clients: int, seconds: float, state_dim: int = 0
-) -> tuple[float, dict[int, int]]:
-    """(requests per second over `clients` connections, replies by batch rows)."""
+    port: int, frame: int, clients: int, seconds: float, state_dim: int = 0, server_pid=None
+) -> tuple[float, dict[int, int], dict[str, float]]:
+    """(requests per second over `clients` connections, replies by batch rows, CPU use):
+    CPU use is the CPU milliseconds per request of the server process and of this one (the
+    client threads), and the cores the two kept busy on average (their CPU seconds over the
+    wall time). Cores busy near the machine's core count mean the run is CPU-bound: no
+    batching can serve more requests than the cores can parse, resize and send."""
     from oat_jax.serve import packb
 
     stack = contextlib.ExitStack()
@@ -268,17 +281,26 @@ def concurrent_clients(
     for t in threads:
         t.start()
     stop_at[0] = time.perf_counter() + seconds
+    cpu0 = (cpu_seconds(server_pid), cpu_seconds())
     t0 = time.perf_counter()
     start.wait()
     for t in threads:
         t.join()
     wall = time.perf_counter() - t0
+    cpu1 = (cpu_seconds(server_pid), cpu_seconds())
     stack.close()
+    n = max(sum(counts), 1)
+    server_cpu, client_cpu = cpu1[0] - cpu0[0], cpu1[1] - cpu0[1]
+    cpu = {
+        "server_cpu_ms_per_request": 1e3 * server_cpu / n,
+        "client_cpu_ms_per_request": 1e3 * client_cpu / n,
+        "cores_busy": (server_cpu + client_cpu) / wall,
+    }
     merged: dict[int, int] = {}
     for b in batches:
         for k, v in b.items():
             merged[k] = merged.get(k, 0) + v
-    return sum(counts) / wall, dict(sorted(merged.items()))
+    return sum(counts) / wall, dict(sorted(merged.items())), cpu
 
 
 def device_name() -> str:
@@ -320,8 +342,8 @@ def main(argv=None) -> dict:
         )
         try:
             remote, infer_ms, total_ms = serial_client(port, args.frame, args.requests, state_dim)
-            rps, batches = concurrent_clients(
-                port, args.frame, args.clients, args.seconds, state_dim
+            rps, batches, cpu = concurrent_clients(
+                port, args.frame, args.clients, args.seconds, state_dim, proc.pid
             )
         finally:
             rc = stop_server(proc)
@@ -353,6 +375,8 @@ def main(argv=None) -> dict:
         "one_client_rps": one_client_rps,
         "over_one_client": rps / one_client_rps,
         "batches": batches,
+        **cpu,
+        "cpu_count": os.cpu_count(),
         "server_rc": rc,
     }
     common.append_row(args.out, row)
@@ -388,6 +412,11 @@ def main(argv=None) -> dict:
     print(
         f"server's account at p50 (batch 1): {row['server_total_p50_ms']:.2f} ms from request "
         f"to reply, of which {row['server_infer_p50_ms']:.2f} ms in the batcher and the policy"
+    )
+    print(
+        f"{args.clients} clients: {cpu['cores_busy']:.2f} of {os.cpu_count()} cores busy; CPU "
+        f"per request {cpu['server_cpu_ms_per_request']:.2f} ms in the server, "
+        f"{cpu['client_cpu_ms_per_request']:.2f} ms in the clients"
     )
     print(f"replies by batch rows: {batches}; server exit status {rc}")
     return row

@@ -435,3 +435,9 @@ def test_serve_latency_bench_row(checkpoint, tmp_path):
     assert 1e3 / row["server_p99_ms"] <= row["one_client_rps"] <= 1e3 / row["server_p50_ms"] * 2
     assert row["over_one_client"] == pytest.approx(row["clients_rps"] / row["one_client_rps"])
     assert set(row["batches"]) <= {1, 2, 3} and sum(row["batches"].values()) > 0
+    # the CPU split: both sides spend CPU on every request, and the two processes together
+    # keep busy no more cores than exist (measured over the same wall time as the rate)
+    assert row["server_cpu_ms_per_request"] > 0 and row["client_cpu_ms_per_request"] > 0
+    cpu_per_request_s = (row["server_cpu_ms_per_request"] + row["client_cpu_ms_per_request"]) / 1e3
+    assert row["cores_busy"] == pytest.approx(cpu_per_request_s * row["clients_rps"], rel=0.02)
+    assert 0 < row["cores_busy"] <= row["cpu_count"] * 1.05
