@@ -10,9 +10,9 @@
 #   STAGES="$SECOND" bash bench/gpu_decode.sh   the rest (the names below)
 # STAGES="a b" runs only those:
 #   bandwidth     the device's read bandwidth (what every row's memory floor divides by)
-#   ar_oat        oat, 7 greedy tokens, bf16 then int8 weights (XLA's matmul, then int8-gemv's
-#                 multiply-reduce), batch 1, each traced for 2 more calls: the rows'
-#                 'profile' says where the device time goes
+#   ar_oat        oat, 7 greedy tokens, bf16 then int8 weights (XLA's matmul, int8-gemv's
+#                 multiply-reduce, then w8a8's int8 x int8 matmul), batch 1, each traced for
+#                 2 more calls: the rows' 'profile' says where the device time goes
 #   l1_oat        oat, the L1-regression head, K = 8, batches 1, 64
 #   l1_oat_step   l1_oat with one query position per timestep (--action_positions=per_step)
 #   par_oat       oat, parallel head, K = 8, batches 1, 8, 64
@@ -51,8 +51,8 @@ from bench.latency import read_bandwidth
 print(f'read bandwidth {read_bandwidth($BW_BYTES) / 1e12:.3f} TB/s')"
 # In priority order: a stage that would start past the budget is skipped.
 # Batch-1 goals: bf16 <= 40 ms (floor 38.4 ms at 2.40 TB/s), int8 <= 25 ms (floor 19.6).
-stage ar_oat "$(cap 170)" $LAT --tokenizers=oat --action_head=tokens \
-  --quantize=none,int8,int8-gemv \
+stage ar_oat "$(cap 210)" $LAT --tokenizers=oat --action_head=tokens \
+  --quantize=none,int8,int8-gemv,w8a8 \
   --batches=1 --profile_calls=2 --profile_dir=/tmp/trace_ar_oat \
   --out="$OUT/latency_ar.jsonl" ${LAT_ARGS:-}
 # The l1 head (OFT's: K x 7 query positions), K = 8.

@@ -15,11 +15,12 @@ apart with `--fuse_projections=false`): ViT(s) + visual tokens + projector, then
   flow only), then the LM head's argmax (or the L1 MLP, or the flow MLP's Euler steps): K
   actions per call, one row per `--action_chunk` K.
 
-`--quantize=int8` runs the LLM's linears on int8 weights (`models/quant.py`); its rows follow
-the bf16 rows of the same configuration, in the same process, and carry `agree_bf16`: the
-fraction of action tokens equal to bf16's on the same inputs (free-running decoding, so one
-flipped token also changes the later ones' context; on random weights the logits are
-near-flat and flip easily), or for `l1` / `flow` `mean_abs_diff_bf16` of their actions.
+`--quantize=int8` (or `int8-gemv`, `w8a8`) runs the LLM's linears on int8 weights
+(`models/quant.py`); its rows follow the bf16 rows of the same configuration, in the same
+process, and carry `agree_bf16`: the fraction of action tokens equal to bf16's on the
+same inputs (free-running decoding, so one flipped token also changes the later ones'
+context; on random weights the logits are near-flat and flip easily), or for `l1` / `flow`
+`mean_abs_diff_bf16` of their actions.
 
 Masks and keypoints are given (the object model and detector are timed by their own
 benchmark). The memory floor is the bytes one call must read over the device's measured

@@ -28,8 +28,8 @@ The policy decodes with a copy of the LLM laid out for it (`inference_model`): L
 adapters merged into the kernels, each block's q/k/v and gate/up projections fused into one
 matmul each (`llama.fuse_projections`; `fuse_projections=False` keeps them apart), and with
 `quantize='int8'` (or `'int8-gemv'`: the batch-1 decode's matmuls as one multiply-reduce
-each) the linears on int8 weights (`oat_jax.models.quant`: half the bytes each decode step
-reads).
+each; or `'w8a8'`: activations quantised per token too, int8 x int8 matmuls) the linears on
+int8 weights (`oat_jax.models.quant`: half the bytes each decode step reads).
 
 `load_policy(workdir)` restores a `train.py` checkpoint: weights, config, norm statistics and
 the tokenizer stored with it. A checkpoint without norm statistics, of another stage, or

@@ -93,19 +93,56 @@ def test_int8_gemv_is_a_multiply_reduce_equal_to_the_reference():
     )
 
 
-@pytest.mark.parametrize("gemv", [False, True])
-def test_int8_concat_is_the_layers_side_by_side(gemv):
+def test_w8a8_is_an_integer_matmul_equal_to_the_reference():
+    """w8a8: each row of x quantised with its own scale max|x| / 127, an int8 x int8 matmul
+    accumulated in int32 (exact: the float64 sum of the same integers), rescaled by the row's
+    and the output channel's scales; an all-zero row gives zeros. The kernel is stored
+    (out, in)."""
+    rng = np.random.default_rng(5)
+    w = rng.normal(0, 0.02, (64, 24)).astype(np.float32)
+    x = rng.normal(size=(3, 64)).astype(np.float32) * np.array([[1.0], [30.0], [0.0]])
+    q, s = quant.quantize_int8(jnp.asarray(w))
+    want_q, want_s = np_quantize(w)
+    amax = np.abs(x.astype(np.float64)).max(-1)
+    sx = np.where(amax > 0, amax / 127.0, 1.0)
+    xq = np.clip(np.round(x / sx[:, None]), -127, 127)
+    got_xq, got_sx = quant.quantize_rows(jnp.asarray(x))
+    assert got_xq.dtype == jnp.int8 and got_sx.shape == (3,)
+    np.testing.assert_array_equal(np.asarray(got_xq), xq)
+    np.testing.assert_allclose(np.asarray(got_sx), sx, rtol=1e-7)
+    layer = quant.Int8Linear(q, s, dtype="float32", a8=True)
+    assert layer.format == "w8a8" and layer.transposed
+    np.testing.assert_array_equal(np.asarray(layer.kernel[...]), want_q.T)
+    prims = {e.primitive.name for e in jax.make_jaxpr(layer)(jnp.asarray(x)).jaxpr.eqns}
+    assert "dot_general" in prims
+    ref = (xq @ want_q) * sx[:, None] * want_s
+    y = layer(jnp.asarray(x))
+    np.testing.assert_allclose(np.asarray(y, np.float64), ref, rtol=1e-6, atol=1e-7)
+    assert not np.asarray(y)[2].any()
+    np.testing.assert_allclose(
+        np.asarray(layer.columns(jnp.asarray(x), 4, 9), np.float64), ref[:, 4:9], rtol=1e-6
+    )
+    # Against the unquantised product: each activation is off by at most sx / 2.
+    bound = sx[:, None] / 2 * np.abs(want_q * want_s).sum(0) + 1e-9
+    assert np.all(np.abs(ref - x.astype(np.float64) @ (want_q * want_s)) <= bound)
+    with pytest.raises(ValueError, match="pick one"):
+        quant.Int8Linear(q, s, dtype="float32", gemv=True, a8=True)
+
+
+@pytest.mark.parametrize("fmt", ["int8", "int8-gemv", "w8a8"])
+def test_int8_concat_is_the_layers_side_by_side(fmt):
     """`Int8Linear.concat` (fused q/k/v, gate/up): the joined kernel and scales are the
     layers' own along the output axis, in the first layer's format, and its output is their
-    outputs concatenated; mixed formats or input sizes are refused."""
+    outputs concatenated (for w8a8, of the same per-row quantised x: the row scale does not
+    depend on the output columns); mixed formats or input sizes are refused."""
     rng = np.random.default_rng(4)
     ws = [rng.normal(0, 0.02, (32, n)).astype(np.float32) for n in (8, 4, 12)]
+    kw = {"gemv": fmt == "int8-gemv", "a8": fmt == "w8a8"}
     layers = [
-        quant.Int8Linear(*quant.quantize_int8(jnp.asarray(w)), dtype="float32", gemv=gemv)
-        for w in ws
+        quant.Int8Linear(*quant.quantize_int8(jnp.asarray(w)), dtype="float32", **kw) for w in ws
     ]
     joined = quant.Int8Linear.concat(layers)
-    assert joined.gemv == gemv and (joined.in_features, joined.out_features) == (32, 24)
+    assert joined.format == fmt and (joined.in_features, joined.out_features) == (32, 24)
     want = [np_quantize(w) for w in ws]
     np.testing.assert_array_equal(
         np.asarray(joined.kernel_in_out()), np.concatenate([q for q, _ in want], -1)
@@ -114,10 +151,24 @@ def test_int8_concat_is_the_layers_side_by_side(gemv):
         np.asarray(joined.scale[...]), np.concatenate([s for _, s in want]), rtol=1e-7
     )
     x = jnp.asarray(rng.normal(size=(3, 32)), jnp.float32)
-    ref = np.asarray(x, np.float64) @ np.concatenate([q * s for q, s in want], -1)
+    xs = np.asarray(x, np.float64)
+    if fmt == "w8a8":
+        sx = np.abs(xs).max(-1, keepdims=True) / 127.0
+        xs = np.clip(np.round(xs / sx), -127, 127) * sx
+    ref = xs @ np.concatenate([q * s for q, s in want], -1)
     np.testing.assert_allclose(np.asarray(joined(x)), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(joined(x)),
+        np.concatenate([np.asarray(m(x)) for m in layers], -1),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+    other_fmt = "int8" if fmt != "int8" else "w8a8"
     other = quant.Int8Linear(
-        *quant.quantize_int8(jnp.asarray(ws[0])), dtype="float32", gemv=not gemv
+        *quant.quantize_int8(jnp.asarray(ws[0])),
+        dtype="float32",
+        gemv=other_fmt == "int8-gemv",
+        a8=other_fmt == "w8a8",
     )
     with pytest.raises(ValueError, match="one format and input size"):
         quant.Int8Linear.concat([layers[0], other])
@@ -234,7 +285,7 @@ def test_lora_is_merged_before_quantisation(tok):
         quant.quantized(model, "int4")
 
 
-@pytest.mark.parametrize("fmt", ["int8", "int8-gemv"])
+@pytest.mark.parametrize("fmt", ["int8", "int8-gemv", "w8a8"])
 def test_policy_quantize_option(tok, fmt):
     """Policy(quantize=fmt) holds int8 (fused) LLM kernels with their scales and gives
     the actions of the policy built from `quant.quantized(model, fmt)` (quantised, then
@@ -251,12 +302,12 @@ def test_policy_quantize_option(tok, fmt):
     out = 2 * cfg.llm_config.intermediate_size
     assert q.dtype == jnp.int8 and q.shape == (
         (out, cfg.llm_config.hidden_size)
-        if fmt == "int8-gemv"
+        if fmt in ("int8-gemv", "w8a8")
         else (cfg.llm_config.hidden_size, out)
     )
     assert flat[("llm", "layers", 0, "mlp", "gate_up_proj", "scale")][...].shape == (out,)
     assert all(
-        m.gemv == (fmt == "int8-gemv")
+        m.format == fmt
         for _, m in nnx.iter_modules(nnx.merge(pol.graphdef, pol.state).llm)
         if isinstance(m, quant.Int8Linear)
     )

@@ -1,4 +1,5 @@
-"""8-bit weight-only quantisation of linear layers, for memory-bound decoding.
+"""8-bit quantisation of linear layers (weight-only, or weights and activations), for
+memory-bound decoding.
 
 A batch-1 action reads every LLM weight once per decode step, so its latency is the weight
 bytes over the memory bandwidth; int8 weights halve those bytes against bf16. Each kernel
@@ -22,6 +23,15 @@ bytes; over the `(in, out)` layout a GPU thread reads one byte per row). The pro
 exact in float32 (bf16 x int8 has at most 16 significant bits), so both formats sum the same
 terms, in different orders.
 
+A third format, `w8a8`, quantises the activations as well: each row of `x` (a token) gets
+its own symmetric scale `sx = max_i |x_i| / 127` at run time, and the layer computes
+
+    y = (round(x / sx) @ q) * sx * s      (int8 x int8, accumulated exactly in int32)
+
+so the matmul runs on the integer tensor cores (cuBLASLt's int8 GEMM reads the int8 kernel
+as it is: no bf16 copy) with the kernel stored `(out, in)`, the "TN" layout those GEMMs
+take. It adds the activations' rounding (at most `sx / 2` per element) to the weights'.
+
 Inference only: `quantize_linears(module)` swaps the `nnx.Linear`s of a module tree for
 `Int8Linear`s in place; `quantized(vla)` gives a copy of a VLA whose LLM runs int8 weights
 (what `bench/latency.py --quantize=int8` times). Nothing trains through them: the quantised
@@ -37,7 +47,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-QUANTIZE = (None, "int8", "int8-gemv")
+QUANTIZE = (None, "int8", "int8-gemv", "w8a8")
 # int8-gemv's multiply-reduce runs on the vector units: at a few rows it is bound by the
 # weight bytes like the matmul, at a batch's rows by arithmetic the tensor cores do faster.
 GEMV_MAX_ROWS = 8
@@ -66,17 +76,41 @@ def quantize_int8(w: jax.Array) -> tuple[jax.Array, jax.Array]:
     return q, scale
 
 
+def quantize_rows(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`x (..., in)` float -> `xq (..., in) int8`, `sx (...,) float32`: symmetric, one scale
+    per row, `sx = max |x| / 127` (1 for an all-zero row), `xq = round(x / sx)` (half to
+    even) clipped to [-127, 127]."""
+    x32 = x.astype(jnp.float32)
+    amax = jnp.max(jnp.abs(x32), axis=-1)
+    sx = jnp.where(amax > 0, amax / 127.0, 1.0)
+    xq = jnp.clip(jnp.round(x32 / sx[..., None]), -127, 127).astype(jnp.int8)
+    return xq, sx
+
+
 def int8_matmul(
-    x: jax.Array, q: jax.Array, scale: jax.Array, dtype, out_dtype=None, gemv: bool = False
+    x: jax.Array,
+    q: jax.Array,
+    scale: jax.Array,
+    dtype,
+    out_dtype=None,
+    gemv: bool = False,
+    a8: bool = False,
 ) -> jax.Array:
     """`x (..., in) @ (q (in, out) * scale (out,))` computed as `(x @ q) * scale`; with
-    `gemv`, q is the transposed `(out, in)` kernel.
+    `gemv` or `a8`, q is the transposed `(out, in)` kernel.
 
     The matmul runs in `dtype` (q converted inside it) with a float32 accumulator; the
     result is cast to `out_dtype` (default `dtype`). With `gemv` and at most
     `GEMV_MAX_ROWS` rows in x, `x @ q` is a float32 multiply-reduce over the input axis.
+    With `a8` (the `w8a8` format), x is quantised per row (`quantize_rows`) and `xq @ q`
+    is an int8 matmul accumulated in int32, rescaled by `sx * scale` in float32.
     """
     dtype = jnp.dtype(dtype)
+    if a8:
+        xq, sx = quantize_rows(x.astype(dtype))
+        y = jnp.einsum("...i,oi->...o", xq, q, preferred_element_type=jnp.int32)
+        y = y.astype(jnp.float32) * sx[..., None] * scale.astype(jnp.float32)
+        return y.astype(out_dtype or dtype)
     xd = x.astype(dtype)
     if gemv and math.prod(x.shape[:-1]) <= GEMV_MAX_ROWS:
         prod = xd.astype(jnp.float32)[..., None, :] * q.astype(jnp.float32)
@@ -90,8 +124,9 @@ def int8_matmul(
 class Int8Linear(nnx.Module):
     """A bias-free `nnx.Linear` with int8 weights: `kernel (in, out) int8` and `scale
     (out,) float32` (with a leading layer axis when stacked by `scan_layers`); `gemv`: few-row
-    matmuls as `int8_matmul`'s multiply-reduce (the `int8-gemv` format), the kernel stored
-    transposed, `(out, in)`. The constructor takes `(in, out)` either way."""
+    matmuls as `int8_matmul`'s multiply-reduce (the `int8-gemv` format); `a8`: activations
+    quantised per row and an int8 x int8 matmul (the `w8a8` format). Both store the kernel
+    transposed, `(out, in)`; the constructor takes `(in, out)` either way."""
 
     def __init__(
         self,
@@ -101,16 +136,29 @@ class Int8Linear(nnx.Module):
         dtype,
         preferred_element_type=None,
         gemv: bool = False,
+        a8: bool = False,
     ):
+        if gemv and a8:
+            raise ValueError("Int8Linear: gemv and a8 are two formats; pick one")
         self.in_features, self.out_features = kernel.shape[-2], kernel.shape[-1]
-        self.kernel = Int8Weight(jnp.swapaxes(kernel, -1, -2) if gemv else kernel)
+        self.gemv, self.a8 = gemv, a8
+        self.kernel = Int8Weight(jnp.swapaxes(kernel, -1, -2) if self.transposed else kernel)
         self.scale = Int8Weight(scale)
         self.dtype = jnp.dtype(dtype)
         self.out_dtype = preferred_element_type
-        self.gemv = gemv
+
+    @property
+    def transposed(self) -> bool:
+        """Whether the kernel is stored `(out, in)`."""
+        return self.gemv or self.a8
+
+    @property
+    def format(self) -> str:
+        """The `quantize` name of this layer's format."""
+        return "w8a8" if self.a8 else "int8-gemv" if self.gemv else "int8"
 
     @classmethod
-    def from_linear(cls, linear: nnx.Linear, gemv: bool = False) -> Int8Linear:
+    def from_linear(cls, linear: nnx.Linear, gemv: bool = False, a8: bool = False) -> Int8Linear:
         if linear.bias is not None:
             raise ValueError(
                 f"Int8Linear has no bias; the layer {linear.in_features} -> "
@@ -123,33 +171,34 @@ class Int8Linear(nnx.Module):
             dtype=linear.dtype or linear.kernel[...].dtype,
             preferred_element_type=linear.preferred_element_type,
             gemv=gemv,
+            a8=a8,
         )
 
     def __call__(self, x: jax.Array) -> jax.Array:
         return int8_matmul(
-            x, self.kernel[...], self.scale[...], self.dtype, self.out_dtype, self.gemv
+            x, self.kernel[...], self.scale[...], self.dtype, self.out_dtype, self.gemv, self.a8
         )
 
     def kernel_in_out(self) -> jax.Array:
         """The int8 kernel as `(..., in, out)`, whatever its stored layout."""
         k = self.kernel[...]
-        return jnp.swapaxes(k, -1, -2) if self.gemv else k
+        return jnp.swapaxes(k, -1, -2) if self.transposed else k
 
     def columns(self, x: jax.Array, lo: int, hi: int) -> jax.Array:
         """The output columns `[lo, hi)` only (reads those weight columns only)."""
-        k = self.kernel[..., lo:hi, :] if self.gemv else self.kernel[..., lo:hi]
+        k = self.kernel[..., lo:hi, :] if self.transposed else self.kernel[..., lo:hi]
         s = self.scale[..., lo:hi]
-        return int8_matmul(x, k, s, self.dtype, self.out_dtype, self.gemv)
+        return int8_matmul(x, k, s, self.dtype, self.out_dtype, self.gemv, self.a8)
 
     @classmethod
     def concat(cls, layers: Sequence[Int8Linear]) -> Int8Linear:
         """One layer computing `layers`' outputs side by side (their output axes joined), in
         the first one's format; the per-output-channel scales join as well."""
         first = layers[0]
-        if any(m.gemv != first.gemv or m.in_features != first.in_features for m in layers):
+        if any(m.format != first.format or m.in_features != first.in_features for m in layers):
             raise ValueError(
                 "Int8Linear.concat needs one format and input size; got "
-                f"{[(m.in_features, m.gemv) for m in layers]}"
+                f"{[(m.in_features, m.format) for m in layers]}"
             )
         return cls(
             jnp.concatenate([m.kernel_in_out() for m in layers], axis=-1),
@@ -157,6 +206,7 @@ class Int8Linear(nnx.Module):
             dtype=first.dtype,
             preferred_element_type=first.out_dtype,
             gemv=first.gemv,
+            a8=first.a8,
         )
 
 
@@ -193,7 +243,7 @@ def quantize_linears(
     module: nnx.Module, exclude: Sequence[str] = DEFAULT_EXCLUDE, quantize: str = "int8"
 ) -> nnx.Module:
     """Replaces every `nnx.Linear` of `module` whose name is not in `exclude` by its
-    `Int8Linear` in the format `quantize` ('int8' or 'int8-gemv'), in place; returns
+    `Int8Linear` in the format `quantize` ('int8', 'int8-gemv' or 'w8a8'), in place; returns
     `module`. Refuses LoRA layers (merge them first: the adapters would otherwise be
     dropped) and a tree with nothing to quantise."""
     from oat_jax.models.lora import LoRALinear
@@ -218,7 +268,7 @@ def quantize_linears(
         parent = module
         for p in path[:-1]:
             parent = parent[p] if isinstance(p, int) else getattr(parent, p)
-        new = Int8Linear.from_linear(linear, gemv=quantize == "int8-gemv")
+        new = Int8Linear.from_linear(linear, gemv=quantize == "int8-gemv", a8=quantize == "w8a8")
         if isinstance(path[-1], int):
             parent[path[-1]] = new
         else:
@@ -254,6 +304,7 @@ __all__ = [
     "Int8Weight",
     "Int8Linear",
     "quantize_int8",
+    "quantize_rows",
     "int8_matmul",
     "linear_columns",
     "quantize_linears",
