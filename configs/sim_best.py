@@ -34,7 +34,9 @@ Expect (one H200, 2026-12-24, seed 0, docs/results.md "The chunked recipe"): 12,
 at batch 64 on 50 demos per task in 8 minutes of training (27 steps/s, 1,747 samples/s,
 12.9 % MFU), then 81.0 ± 0.8 % success over 40 tasks x 50 episodes temporally ensembled
 (spatial 85.6, object 86.0, goal 83.4, long 69.0). 6,000 steps give 70.8 % (40 x 10
-episodes). The patch baseline and other seeds are not measured yet.
+episodes). `:flow,per_step` gives 73.0 % at 6,000 steps on the same 40 x 10 episodes (one
+H100, 2026-12-24; 252 s of training at 28.9 steps/s): `JOBS="flow,per_step:0" STEPS=6000
+bash bench/gpu_recipe.sh`. The patch baseline and other seeds are not measured yet.
 """
 
 from configs import common, sim_256
