@@ -60,31 +60,29 @@ class Int8Weight(nnx.Variable):
     """A quantised weight or its scale (not an `nnx.Param`: never trained)."""
 
 
-def quantize_int8(w: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """`w (..., in, out)` float -> `q (..., in, out) int8`, `scale (..., out) float32`.
+def _symmetric_int8(x: jax.Array, axis: int) -> tuple[jax.Array, jax.Array]:
+    """`x` float -> `(q int8, scale float32)`: `scale = max |x| / 127` over `axis` (1 where
+    that is all zero: q is 0 either way), `q = round(x / scale)` (half to even) clipped to
+    [-127, 127]; `scale` has `axis` removed."""
+    x32 = x.astype(jnp.float32)
+    amax = jnp.max(jnp.abs(x32), axis=axis)
+    scale = jnp.where(amax > 0, amax / 127.0, 1.0)
+    q = jnp.round(x32 / jnp.expand_dims(scale, axis))
+    return jnp.clip(q, -127, 127).astype(jnp.int8), scale
 
-    Symmetric per output channel: `scale = max |w| / 127` over the input axis, `q =
-    round(w / scale)` (half to even) clipped to [-127, 127]. An all-zero channel gets scale 1
-    (its q is 0 either way).
-    """
+
+def quantize_int8(w: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`w (..., in, out)` float -> `q (..., in, out) int8`, `scale (..., out) float32`:
+    symmetric per output channel (the max over the input axis)."""
     if w.ndim < 2:
         raise ValueError(f"quantize_int8 needs a (..., in, out) kernel; got shape {w.shape}")
-    w32 = w.astype(jnp.float32)
-    amax = jnp.max(jnp.abs(w32), axis=-2)
-    scale = jnp.where(amax > 0, amax / 127.0, 1.0)
-    q = jnp.clip(jnp.round(w32 / scale[..., None, :]), -127, 127).astype(jnp.int8)
-    return q, scale
+    return _symmetric_int8(w, axis=-2)
 
 
 def quantize_rows(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """`x (..., in)` float -> `xq (..., in) int8`, `sx (...,) float32`: symmetric, one scale
-    per row, `sx = max |x| / 127` (1 for an all-zero row), `xq = round(x / sx)` (half to
-    even) clipped to [-127, 127]."""
-    x32 = x.astype(jnp.float32)
-    amax = jnp.max(jnp.abs(x32), axis=-1)
-    sx = jnp.where(amax > 0, amax / 127.0, 1.0)
-    xq = jnp.clip(jnp.round(x32 / sx[..., None]), -127, 127).astype(jnp.int8)
-    return xq, sx
+    per row (a token's activations)."""
+    return _symmetric_int8(x, axis=-1)
 
 
 def int8_matmul(
