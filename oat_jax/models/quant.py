@@ -156,7 +156,10 @@ class Int8Linear(nnx.Module):
         return "w8a8" if self.a8 else "int8-gemv" if self.gemv else "int8"
 
     @classmethod
-    def from_linear(cls, linear: nnx.Linear, gemv: bool = False, a8: bool = False) -> Int8Linear:
+    def from_linear(cls, linear: nnx.Linear, fmt: str = "int8") -> Int8Linear:
+        """`linear` quantised, in the format named `fmt` (the inverse of `format`)."""
+        if fmt not in QUANTIZE[1:]:
+            raise ValueError(f"Int8Linear format must be one of {QUANTIZE[1:]}; got {fmt!r}")
         if linear.bias is not None:
             raise ValueError(
                 f"Int8Linear has no bias; the layer {linear.in_features} -> "
@@ -168,8 +171,8 @@ class Int8Linear(nnx.Module):
             scale,
             dtype=linear.dtype or linear.kernel[...].dtype,
             preferred_element_type=linear.preferred_element_type,
-            gemv=gemv,
-            a8=a8,
+            gemv=fmt == "int8-gemv",
+            a8=fmt == "w8a8",
         )
 
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -266,7 +269,7 @@ def quantize_linears(
         parent = module
         for p in path[:-1]:
             parent = parent[p] if isinstance(p, int) else getattr(parent, p)
-        new = Int8Linear.from_linear(linear, gemv=quantize == "int8-gemv", a8=quantize == "w8a8")
+        new = Int8Linear.from_linear(linear, quantize)
         if isinstance(path[-1], int):
             parent[path[-1]] = new
         else:
