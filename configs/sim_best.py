@@ -34,7 +34,8 @@ Expect (one H200, 2026-12-24, seed 0, docs/results.md "The chunked recipe"): 12,
 at batch 64 on 50 demos per task in 8 minutes of training (27 steps/s, 1,747 samples/s,
 12.9 % MFU), then 81.0 ± 0.8 % success over 40 tasks x 50 episodes temporally ensembled
 (spatial 85.6, object 86.0, goal 83.4, long 69.0). 6,000 steps give 70.8 % (40 x 10
-episodes). `:flow,per_step` gives 73.0 % at 6,000 steps on the same 40 x 10 episodes (one
+episodes); 20,000 steps give 79.3 % on the 40 x 50 episodes (one H100, 2026-12-25), no
+gain. `:flow,per_step` gives 73.0 % at 6,000 steps on the same 40 x 10 episodes (one
 H100, 2026-12-24; 252 s of training at 28.9 steps/s): `JOBS="flow,per_step:0" STEPS=6000
 bash bench/gpu_recipe.sh`. The patch baseline and other seeds are not measured yet.
 """
@@ -45,6 +46,6 @@ from configs import common, sim_256
 def get_config(arg: str = ""):
     """`sim_256.py:l1` and then `arg`'s variants (a later head variant replaces l1)."""
     c = sim_256.get_config("l1")
-    c.train.steps = 12_000  # the measured recipe; its loss still falls at the end
+    c.train.steps = 12_000  # the measured recipe; 20,000 steps do no better
     common.apply_variants(c, arg, {**common.ABLATIONS, **common.HEADS})
     return c
