@@ -25,7 +25,11 @@
 # BUDGET=560; the peers: STAGES="peer16 peer256" BUDGET=300):
 #   train_scan, train_unrolled   the 7B oat LoRA step at batch 32, the stacked layers (the
 #                 default) against the unrolled stack (no per-layer weight copies: the
-#                 scanned step's 15 % memcpy), same process flags otherwise
+#                 scanned step's 15 % memcpy), same process flags otherwise; unrolled ran
+#                 1.31x the scanned on an H100 (BENCHMARKS.md) in 18.7 GB less
+#   train_unrolled_big       the unrolled oat step at batches 48 and 64, the room it frees
+#   train_unrolled_patches   the unrolled patch baseline at batch 16 (oat / patches at equal
+#                 batch beside train_unrolled)
 #   peer16, peer256              the PyTorch peer given Oat's 16 visual tokens / all 256
 #
 #   [STAGES=...] [BUDGET=560] bash bench/gpu_decode.sh
@@ -84,6 +88,10 @@ stage train_scan "$(cap 200)" $TT --sizes=7b --tokenizers=oat --modes=lora --bat
   --out="$OUT/train_ab.jsonl" ${TT_ARGS:-}
 stage train_unrolled "$(cap 330)" $TT --sizes=7b --tokenizers=oat --modes=lora --batches=32 \
   --scan=false --out="$OUT/train_ab.jsonl" ${TT_ARGS:-}
+stage train_unrolled_big "$(cap 420)" $TT --sizes=7b --tokenizers=oat --modes=lora \
+  --batches=48,64 --scan=false --out="$OUT/train_ab.jsonl" ${TT_ARGS:-}
+stage train_unrolled_patches "$(cap 330)" $TT --sizes=7b --tokenizers=patches --modes=lora \
+  --batches=16 --scan=false --out="$OUT/train_ab.jsonl" ${TT_ARGS:-}
 stage peer16 "$(cap 150)" python -m bench.peer_torch --preset=h100 --visual_tokens=16 \
   --batches=32,48,64 --out="$OUT/peer.jsonl" ${PEER_ARGS:-}
 stage peer256 "$(cap 130)" python -m bench.peer_torch --preset=h100 --out="$OUT/peer.jsonl" \
