@@ -1,6 +1,7 @@
 """Test-wide settings. XLA and JAX flags must be set before jax is first imported."""
 
 import os
+import signal
 import tempfile
 
 # jaxlib's batched Cholesky deadlocks on 2-core CPUs under the concurrency-optimised
@@ -22,3 +23,10 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(32 << 30))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+# A shell starts background jobs (`cmd &`, nohup) with SIGINT ignored, and an ignored signal
+# stays ignored across exec: Python then installs no KeyboardInterrupt handler, and the
+# Ctrl-C tests (in this process and in the processes they start) would see nothing. The
+# tests need the interactive default, whatever launched them.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
