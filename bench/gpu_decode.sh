@@ -84,14 +84,16 @@ stage ar_oat_apart "$(cap 110)" $LAT --tokenizers=oat --action_head=tokens --bat
 
 # The training A/B (and the peer beside it), for a call of its own.
 TT="python -m bench.train_throughput --isolate=false --time_budget_s=0 --parallel_compile=6"
-stage train_scan "$(cap 200)" $TT --sizes=7b --tokenizers=oat --modes=lora --batches=32 \
-  --out="$OUT/train_ab.jsonl" ${TT_ARGS:-}
-stage train_unrolled "$(cap 330)" $TT --sizes=7b --tokenizers=oat --modes=lora --batches=32 \
-  --scan=false --out="$OUT/train_ab.jsonl" ${TT_ARGS:-}
-stage train_unrolled_big "$(cap 420)" $TT --sizes=7b --tokenizers=oat --modes=lora \
-  --batches=48,64 --scan=false --out="$OUT/train_ab.jsonl" ${TT_ARGS:-}
-stage train_unrolled_patches "$(cap 330)" $TT --sizes=7b --tokenizers=patches --modes=lora \
-  --batches=16 --scan=false --out="$OUT/train_ab.jsonl" ${TT_ARGS:-}
+# One 7B LoRA stage: name, cap, then what sets it apart (TT_ARGS last: they win).
+lora_stage() {
+  local name=$1 c=$2; shift 2
+  stage "$name" "$(cap "$c")" $TT --sizes=7b --modes=lora "$@" --out="$OUT/train_ab.jsonl" \
+    ${TT_ARGS:-}
+}
+lora_stage train_scan 200 --tokenizers=oat --batches=32
+lora_stage train_unrolled 330 --tokenizers=oat --batches=32 --scan=false
+lora_stage train_unrolled_big 420 --tokenizers=oat --batches=48,64 --scan=false
+lora_stage train_unrolled_patches 330 --tokenizers=patches --batches=16 --scan=false
 stage peer16 "$(cap 150)" python -m bench.peer_torch --preset=h100 --visual_tokens=16 \
   --batches=32,48,64 --out="$OUT/peer.jsonl" ${PEER_ARGS:-}
 stage peer256 "$(cap 130)" python -m bench.peer_torch --preset=h100 --out="$OUT/peer.jsonl" \
