@@ -9,9 +9,11 @@
 #
 # JOBS="0 1 2 patches:0" trains several runs ([VARIANT:]SEED each; default: VARIANT:SEED)
 # side by side on the one card, as separate processes that allocate memory as they go: the
-# first generates the dataset, the others start once it is complete. A 98M-parameter model
-# at batch 64 uses a small part of an H100 (12.9 % MFU on an H200), so concurrent runs share
-# it; each run's steps/s is in its log.
+# first generates the dataset, the others start once it is complete (a job whose dataset differs,
+# such as `wrist:0`'s data/sim<DEMOS>_wrist, generates its own). Runs that share the card
+# each go at about half speed (H100, 2026-12-25: `wrist:0` at 10.3 steps/s beside
+# `flow,per_step,wrist:0`'s 12.3, against 20.7 and 25.1 alone), so several jobs save calls,
+# not time; each run's steps/s is in its log.
 #
 # EXECUTE lists the actions run per chunk (one eval each, e.g. "4 8"); ENSEMBLE=1 (the
 # default; ENSEMBLE= drops it) adds a temporally ensembled eval (every step re-plans). The
@@ -34,6 +36,9 @@ EXECUTE=${EXECUTE:-}; ENSEMBLE=${ENSEMBLE-1}; EPISODES=${EPISODES:-10}
 SUITES=${SUITES:-spatial,object,goal,long}
 DATA=data/sim$DEMOS
 
+data_of() {  # a job's dataset: the wrist variant's renders the wrist camera into its own folder
+  [[ ,$(variant_of "$1"), == *,wrist,* ]] && echo "${DATA}_wrist" || echo "$DATA"
+}
 variant_of() { [[ $1 == *:* ]] && echo "${1%:*}" || echo ""; }
 seed_of() { echo "${1##*:}"; }
 name_of() {  # the workdir name of a job: <config>[_<variant>]_s<seed>
@@ -46,7 +51,7 @@ train_cmd() {  # the train.py command line of a job
     --config.seed="$(seed_of "$1")" --config.train.steps="$STEPS" \
     --config.train.batch_size="$BATCH" --config.train.ckpt_every="${CKPT_EVERY:-2000}" \
     --config.train.tqdm=False --config.train.log_every=500 \
-    --config.data.paths="\"('$DATA',)\"" --config.data.generate.demos_per_task="$DEMOS" \
+    --config.data.paths="\"('$(data_of "$1")',)\"" --config.data.generate.demos_per_task="$DEMOS" \
     --config.data.generate.batch_size=400 --config.data.generate.videos=False
 }
 
@@ -57,7 +62,7 @@ if [ $# -gt 1 ]; then export XLA_PYTHON_CLIENT_PREALLOCATE=false; fi
 T0=$SECONDS; CAP=${TRAIN_S:-420}; PIDS=(); STARTED=(); FINISHED=()
 for job in "$@"; do
   if [ ${#PIDS[@]} -eq 1 ]; then
-    while [ ! -f "$DATA/dataset_info.json" ] && kill -0 "${PIDS[0]}" 2>/dev/null; do
+    while [ ! -f "$(data_of "${STARTED[0]}")/dataset_info.json" ] && kill -0 "${PIDS[0]}" 2>/dev/null; do
       sleep 2
     done
   fi

@@ -35,9 +35,14 @@ at batch 64 on 50 demos per task in 8 minutes of training (27 steps/s, 1,747 sam
 12.9 % MFU), then 81.0 ± 0.8 % success over 40 tasks x 50 episodes temporally ensembled
 (spatial 85.6, object 86.0, goal 83.4, long 69.0). 6,000 steps give 70.8 % (40 x 10
 episodes); 20,000 steps give 79.3 % on the 40 x 50 episodes (one H100, 2026-12-25), no
-gain. `:flow,per_step` gives 73.0 % at 6,000 steps on the same 40 x 10 episodes (one
-H100, 2026-12-24; 252 s of training at 28.9 steps/s): `JOBS="flow,per_step:0" STEPS=6000
-bash bench/gpu_recipe.sh`. The patch baseline and other seeds are not measured yet.
+gain. `:wrist` (the gripper's camera as 2 x 2 more tokens, data in data/sim50_wrist) gives
+84.3 ± 0.7 % on the same 40 x 50 episodes (spatial 91.6, object 87.0, goal 86.0, long 72.6;
+one H100, 2026-12-25; 20.7 steps/s): `JOBS="wrist:0" EPISODES=50 EVAL_S=180
+bash bench/gpu_recipe.sh`, twice. `:flow,per_step,wrist` gives 75.2 % (40 x 10), below
+L1's 81.5 % on those episodes. `:flow,per_step` gives 73.0 % at 6,000 steps on the same
+40 x 10 episodes (one H100, 2026-12-24; 252 s of training at 28.9 steps/s):
+`JOBS="flow,per_step:0" STEPS=6000 bash bench/gpu_recipe.sh`. The patch baseline and other
+seeds are not measured yet.
 """
 
 from configs import common, sim_256
