@@ -14,7 +14,7 @@
 #                 multiply-reduce, then w8a8's int8 x int8 matmul), batch 1, each traced for
 #                 2 more calls: the rows' 'profile' says where the device time goes
 #   l1_oat        oat, the L1-regression head, K = 8, batches 1, 64
-#   l1_oat_step   l1_oat with one query position per timestep (--action_positions=per_step)
+#   l1_oat_step   l1_oat with one query position per timestep (--action_positions=per_step), bf16 and w8a8
 #   par_oat       oat, parallel head, K = 8, batches 1, 8, 64
 #   ar_oat64      ar_oat at batch 64: int8's token agreement with bf16 over 448 tokens
 #   par_patches   patches (256 visual tokens), parallel head, K = 8, batches 1, 8, 64
@@ -64,8 +64,12 @@ stage l1_oat "$(cap 110)" $LAT --tokenizers=oat --action_head=l1 --action_chunk=
   --batches=1,64 --out="$OUT/latency_l1.jsonl" ${LAT_ARGS:-}
 # The l1 head with one query per timestep (K positions, not K x 7): the LLM's rows per
 # sample fall from about 100 to about 50, what batch 64's compute-bound rate scales with.
-stage l1_oat_step "$(cap 110)" $LAT --tokenizers=oat --action_head=l1 --action_chunk=8 \
-  --action_positions=per_step --batches=1,64 --out="$OUT/latency_l1.jsonl" ${LAT_ARGS:-}
+# w8a8 beside bf16: the chunk's one LLM pass covers about 56 rows (prompt, visual tokens,
+# queries), past int8-gemv's 8-row multiply-reduce, so an int8 x int8 matmul is what halves
+# the weight bytes it reads.
+stage l1_oat_step "$(cap 150)" $LAT --tokenizers=oat --action_head=l1 --action_chunk=8 \
+  --action_positions=per_step --quantize=none,w8a8 --batches=1,64 \
+  --out="$OUT/latency_l1.jsonl" ${LAT_ARGS:-}
 # Goals: one chunk of 8 at batch 1 <= 15 ms (floor 6.0 ms), >= 5,000 actions/s at batch 64.
 stage par_oat "$(cap 170)" $LAT --tokenizers=oat --action_head=parallel --action_chunk=8 \
   --batches=1,8,64 --out="$OUT/latency_par.jsonl" ${LAT_ARGS:-}
