@@ -66,10 +66,10 @@ stage l1_oat "$(cap 110)" $LAT --tokenizers=oat --action_head=l1 --action_chunk=
 # sample fall from about 100 to about 50, what batch 64's compute-bound rate scales with.
 # w8a8 beside bf16: the chunk's one LLM pass covers about 56 rows (prompt, visual tokens,
 # queries), past int8-gemv's 8-row multiply-reduce, so an int8 x int8 matmul is what halves
-# the weight bytes it reads.
+# the weight bytes it reads. The trace says where batch 1's time over its floor goes.
 stage l1_oat_step "$(cap 150)" $LAT --tokenizers=oat --action_head=l1 --action_chunk=8 \
   --action_positions=per_step --quantize=none,w8a8 --batches=1,64 \
-  --out="$OUT/latency_l1.jsonl" ${LAT_ARGS:-}
+  --profile_calls=2 --profile_dir=/tmp/trace_l1_step --out="$OUT/latency_l1.jsonl" ${LAT_ARGS:-}
 # Goals: one chunk of 8 at batch 1 <= 15 ms (floor 6.0 ms), >= 5,000 actions/s at batch 64.
 stage par_oat "$(cap 170)" $LAT --tokenizers=oat --action_head=parallel --action_chunk=8 \
   --batches=1,8,64 --out="$OUT/latency_par.jsonl" ${LAT_ARGS:-}
