@@ -14,7 +14,8 @@
 #                 multiply-reduce, then w8a8's int8 x int8 matmul), batch 1, each traced for
 #                 2 more calls: the rows' 'profile' says where the device time goes
 #   l1_oat        oat, the L1-regression head, K = 8, batches 1, 64
-#   l1_oat_step   l1_oat with one query position per timestep (--action_positions=per_step), bf16 and w8a8
+#   l1_oat_step   l1_oat with one query position per timestep (--action_positions=per_step),
+#                 bf16 and w8a8, batch 1 traced for 2 more calls
 #   par_oat       oat, parallel head, K = 8, batches 1, 8, 64
 #   ar_oat64      ar_oat at batch 64: int8's token agreement with bf16 over 448 tokens
 #   par_patches   patches (256 visual tokens), parallel head, K = 8, batches 1, 8, 64

@@ -36,8 +36,14 @@ EXECUTE=${EXECUTE:-}; ENSEMBLE=${ENSEMBLE-1}; EPISODES=${EPISODES:-10}
 SUITES=${SUITES:-spatial,object,goal,long}
 DATA=data/sim$DEMOS
 
-data_of() {  # a job's dataset: the wrist variant's renders the wrist camera into its own folder
-  [[ ,$(variant_of "$1"), == *,wrist,* ]] && echo "${DATA}_wrist" || echo "$DATA"
+data_of() {  # a job's dataset: its config's (a variant with the wrist camera reads its own)
+  python -c "import importlib.util as u, sys
+from configs import common
+spec = u.spec_from_file_location('job_config', sys.argv[1]); m = u.module_from_spec(spec)
+spec.loader.exec_module(m)
+wrist = m.get_config(sys.argv[2]).data.wrist
+print(common.wrist_data_path(sys.argv[3]) if wrist else sys.argv[3])" \
+    "$CONFIG" "$(variant_of "$1")" "$DATA"
 }
 variant_of() { [[ $1 == *:* ]] && echo "${1%:*}" || echo ""; }
 seed_of() { echo "${1##*:}"; }
@@ -45,13 +51,13 @@ name_of() {  # the workdir name of a job: <config>[_<variant>]_s<seed>
   local v; v=$(variant_of "$1")
   echo "$(basename "$CONFIG" .py)${v:+_${v//,/_}}_s$(seed_of "$1")"
 }
-train_cmd() {  # the train.py command line of a job
+train_cmd() {  # the train.py command line of a job ($1) on its dataset ($2)
   local v; v=$(variant_of "$1")
   echo python train.py --config="$CONFIG${v:+:$v}" --workdir="$RUNS/$(name_of "$1")" \
     --config.seed="$(seed_of "$1")" --config.train.steps="$STEPS" \
     --config.train.batch_size="$BATCH" --config.train.ckpt_every="${CKPT_EVERY:-2000}" \
     --config.train.tqdm=False --config.train.log_every=500 \
-    --config.data.paths="\"('$(data_of "$1")',)\"" --config.data.generate.demos_per_task="$DEMOS" \
+    --config.data.paths="\"('$2',)\"" --config.data.generate.demos_per_task="$DEMOS" \
     --config.data.generate.batch_size=400 --config.data.generate.videos=False
 }
 
@@ -59,10 +65,10 @@ set -- $JOBS
 # Every run under the same cap, the first alone until the dataset is complete; several runs
 # share the card, so none preallocates JAX's 75 % of it.
 if [ $# -gt 1 ]; then export XLA_PYTHON_CLIENT_PREALLOCATE=false; fi
-T0=$SECONDS; CAP=${TRAIN_S:-420}; PIDS=(); STARTED=(); FINISHED=()
+T0=$SECONDS; CAP=${TRAIN_S:-420}; PIDS=(); STARTED=(); FINISHED=(); FIRST_DATA=
 for job in "$@"; do
   if [ ${#PIDS[@]} -eq 1 ]; then
-    while [ ! -f "$(data_of "${STARTED[0]}")/dataset_info.json" ] && kill -0 "${PIDS[0]}" 2>/dev/null; do
+    while [ ! -f "$FIRST_DATA/dataset_info.json" ] && kill -0 "${PIDS[0]}" 2>/dev/null; do
       sleep 2
     done
   fi
@@ -70,7 +76,8 @@ for job in "$@"; do
   if [ "$left" -lt 1 ]; then
     echo "train $(name_of "$job") skipped (no time left)" | tee -a "$LOG"; continue
   fi
-  timeout -k "${GRACE:-30}" "$left" bash -c "exec $(train_cmd "$job")" \
+  data=$(data_of "$job"); FIRST_DATA=${FIRST_DATA:-$data}
+  timeout -k "${GRACE:-30}" "$left" bash -c "exec $(train_cmd "$job" "$data")" \
     > "$OUT/train_$(name_of "$job").log" 2>&1 &
   PIDS+=($!); STARTED+=("$job")
 done

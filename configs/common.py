@@ -150,12 +150,17 @@ HEADS = {
 }
 
 
+def wrist_data_path(path: str) -> str:
+    """Where a generated dataset with the wrist camera lives, beside the one without."""
+    return path.rstrip("/") + "_wrist"
+
+
 def _wrist(c):
     c.model.wrist_tokens = "pool2"
     c.data.wrist = True
     if c.data.generate.enabled and not c.data.generate.wrist:
         c.data.generate.wrist = True
-        c.data.paths = (c.data.paths[0].rstrip("/") + "_wrist",) + tuple(c.data.paths[1:])
+        c.data.paths = (wrist_data_path(c.data.paths[0]),) + tuple(c.data.paths[1:])
 
 
 # Input variants. `:wrist`: a second camera on the gripper (OpenVLA-OFT's wrist image), its
