@@ -65,6 +65,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--batch_size", type=int, default=64, help="envs per jitted chunk")
     p.add_argument("--videos_per_task", type=int, default=2)
     p.add_argument("--max_steps", type=int, default=0, help="cap per episode (0: horizon)")
+    p.add_argument(
+        "--gripper_levels",
+        default="",
+        help="comma-separated gripper commands the executed one snaps to, e.g. -1,0.3,1 "
+        "(the simulator expert's) or -1,1 (LIBERO's binary gripper); empty: as predicted",
+    )
+    p.add_argument(
+        "--horizon_scale",
+        type=float,
+        default=1.0,
+        help="each task's horizon times this; > 1 is a diagnostic (would more time add "
+        "successes?), the benchmark is at 1",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--init_seed", type=int, default=0, help="which fixed eval init states")
     p.add_argument(
@@ -219,18 +232,41 @@ def run_label(names: tuple[str, ...]) -> str:
 
 
 def run_folder(
-    workdir: str, policy: str, step, names: tuple[str, ...], seed: int, episodes: int
+    workdir: str,
+    policy: str,
+    step,
+    names: tuple[str, ...],
+    seed: int,
+    episodes: int,
+    horizon_scale: float = 1.0,
 ) -> str:
-    """<workdir>/eval/<policy>_step<N>_<label>_s<seed>_e<episodes> (no _step<N> without a
-    checkpoint), with -2, -3, ... added when that folder exists (a run never writes into
-    another's)."""
+    """<workdir>/eval/<policy>_step<N>_<label>_s<seed>_e<episodes>[_h<scale>] (no _step<N>
+    without a checkpoint, no _h<scale> at the benchmark's horizon), with -2, -3, ... added
+    when that folder exists (a run never writes into another's)."""
     at = "" if step is None else f"_step{step}"
-    base = os.path.join(workdir, "eval", f"{policy}{at}_{run_label(names)}_s{seed}_e{episodes}")
+    h = "" if horizon_scale == 1 else f"_h{horizon_scale:g}"
+    base = os.path.join(workdir, "eval", f"{policy}{at}_{run_label(names)}_s{seed}_e{episodes}{h}")
     out, k = base, 1
     while os.path.exists(out):
         k += 1
         out = f"{base}-{k}"
     return out
+
+
+def gripper_levels(text: str) -> tuple[float, ...]:
+    """'--gripper_levels' as floats in [-1, 1] ('' -> ()); a bad entry raises, naming it."""
+    from oat_jax.cli import OatError
+
+    levels = []
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        try:
+            v = float(part)
+        except ValueError:
+            raise OatError(f"--gripper_levels: {part!r} is not a number") from None
+        if not -1.0 <= v <= 1.0:
+            raise OatError(f"--gripper_levels: {v} is outside the action range [-1, 1]")
+        levels.append(v)
+    return tuple(levels)
 
 
 def check_finite_weights(policy, where: str) -> None:
@@ -261,6 +297,9 @@ def main(argv=None):
     from oat_jax.cli import OatError
     from oat_jax.sim import observe as observation
 
+    levels = gripper_levels(args.gripper_levels)  # bad input fails before any loading
+    if levels and args.policy != "vla":
+        raise OatError("--gripper_levels applies to --policy=vla only")
     step = None if args.step < 0 else args.step
     workdir = _workdir(args.checkpoint, step)
     have_ckpt = workdir is not None
@@ -294,6 +333,7 @@ def main(argv=None):
         batch_size=args.batch_size,
         videos_per_task=args.videos_per_task,
         max_steps=args.max_steps,
+        horizon_scale=args.horizon_scale,
     )
     step_label = meta.get("step") if meta is not None else None
     if args.out:
@@ -305,7 +345,9 @@ def main(argv=None):
                 "overwritten)"
             )
     else:
-        out = run_folder(workdir, args.policy, step_label, names, args.seed, episodes)
+        out = run_folder(
+            workdir, args.policy, step_label, names, args.seed, episodes, args.horizon_scale
+        )
     config_checks.check_writable(out, "--out")  # before anything is simulated
 
     annotator = None
@@ -336,12 +378,18 @@ def main(argv=None):
                 args.annotator_objects, args.annotator_gripper, mask_grid=spec.grid
             )
         coef = args.ensemble_coef if args.temporal_ensemble else None
-        agent = ev.vla_agent(policy, execute=args.execute, ensemble_coef=coef)
+        agent = ev.vla_agent(
+            policy,
+            execute=args.execute,
+            ensemble_coef=coef,
+            gripper_levels=levels,
+        )
         info.update(
             step=meta.get("step"),
             config=ckpt_lib.config_to_dict(config),
             execute=args.execute or policy.chunk,
             ensemble_coef=coef,
+            gripper_levels=list(levels),
         )
     else:
         agent = ev.expert_agent(settings.control_hz)

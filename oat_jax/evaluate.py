@@ -24,14 +24,16 @@ noise comes from that key). Same seed, same numbers.
 Outputs of `evaluate(..., out_dir)`: `report.json` (per task successes / rate / binomial SE,
 the subgoal rate (partial credit: the fraction of a task's goals reached at some step), per
 suite and overall means, env-steps/s, compile time, seed, checkpoint, config), one mp4
-per recorded episode under `videos/` (raw frame | object masks + agent grid), and
-`format_table(report)` for the console.
+per recorded episode under `videos/` (raw frame | object masks + agent grid) and
+`success_by_time.png` (success against time as a fraction of the horizon, per suite: is
+the horizon what cuts episodes off?); `format_table(report)` is the console table.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import importlib.metadata
 import math
 import os
@@ -58,6 +60,7 @@ from oat_jax.sim import render as render_lib
 from oat_jax.sim.observe import ObsSpec, make_observe
 
 REPORT_FILE = "report.json"
+SUCCESS_PLOT = "success_by_time.png"
 VIDEO_DIR = "videos"
 VIDEO_MIN_SIDE = 256  # small frames are upscaled (nearest) to at least this height
 
@@ -88,7 +91,13 @@ class Agent:
     lazy_obs: bool = False
 
 
-def vla_agent(policy: Policy, *, execute: int = 0, ensemble_coef: float | None = None) -> Agent:
+def vla_agent(
+    policy: Policy,
+    *,
+    execute: int = 0,
+    ensemble_coef: float | None = None,
+    gripper_levels: tuple[float, ...] = (),
+) -> Agent:
     """The VLA: `Policy.apply` on the observation (greedy decoding: no randomness).
 
     A chunked policy (K = `policy.chunk` > 1) runs receding-horizon: it re-plans every
@@ -99,7 +108,10 @@ def vla_agent(policy: Policy, *, execute: int = 0, ensemble_coef: float | None =
     (`Agent.lazy_obs`), so steps between re-plans cost neither. A one-action policy
     without ensembling renders and runs every step.
     The observation's proprio is the env's `(ee_pos, gripper_state)`, as the dataset's.
+    gripper_levels: the executed gripper command snaps to the nearest of these
+    (`action_heads.snap_gripper`, after ensembling); empty: as predicted.
     """
+    snap = functools.partial(heads_lib.snap_gripper, levels=tuple(map(float, gripper_levels)))
     k = policy.chunk
     execute = execute or k
     heads_lib.check_execute(k, execute)
@@ -123,7 +135,7 @@ def vla_agent(policy: Policy, *, execute: int = 0, ensemble_coef: float | None =
     if k == 1 and ensemble_coef is None:
 
         def act(params, carry, state, obs, ids, attn_mask):
-            return carry, plan(params, state, obs, ids, attn_mask)[:, 0]
+            return carry, snap(plan(params, state, obs, ids, attn_mask)[:, 0])
 
         return Agent(
             "vla", policy.state, lambda params, keys, state: (), act, True, policy.prompt_tokens
@@ -142,7 +154,7 @@ def vla_agent(policy: Policy, *, execute: int = 0, ensemble_coef: float | None =
             lambda b: b,
             buf,
         )
-        return (i + 1, buf), heads_lib.chunk_action(buf, i, execute, ensemble_coef)
+        return (i + 1, buf), snap(heads_lib.chunk_action(buf, i, execute, ensemble_coef))
 
     return Agent("vla", policy.state, init, act, True, policy.prompt_tokens, lazy_obs=True)
 
@@ -345,6 +357,8 @@ class EvalSettings:
       the local devices).
     videos_per_task: the first episodes of each task recorded as mp4.
     max_steps: cap on control steps per episode (0: each task's horizon).
+    horizon_scale: each task's horizon times this (`env.Env`): > 1 asks whether the
+      episodes that fail would succeed given more time; the benchmark is at 1.
     """
 
     tasks: tuple[str, ...]
@@ -356,6 +370,7 @@ class EvalSettings:
     videos_per_task: int = 2
     max_steps: int = 0
     control_hz: float = 10.0
+    horizon_scale: float = 1.0
 
     def __post_init__(self):
         object.__setattr__(self, "tasks", tuple(self.tasks))
@@ -372,6 +387,8 @@ class EvalSettings:
             )
         if self.videos_per_task < 0 or self.max_steps < 0 or self.first_episode < 0:
             raise ValueError("videos_per_task, max_steps and first_episode must be >= 0")
+        if not self.horizon_scale > 0:
+            raise ValueError(f"horizon_scale must be > 0; got {self.horizon_scale}")
 
     def horizons(self, env: env_lib.Env) -> np.ndarray:
         """(n_tasks,) control steps each task's episodes may take."""
@@ -438,7 +455,11 @@ def build_rollout(
     _, v = plan_chunks(
         len(settings.tasks), settings.episodes_per_task, settings.videos_per_task, batch
     )
-    env = env_lib.Env(image_size=spec.render_size, control_hz=settings.control_hz)
+    env = env_lib.Env(
+        image_size=spec.render_size,
+        control_hz=settings.control_hz,
+        horizon_scale=settings.horizon_scale,
+    )
     renderer = render_lib.Renderer(
         env.mj_model, spec.render_size, spec.render_size, scene.CAMERA_NAME
     )
@@ -487,6 +508,11 @@ def run_episodes(
         rollout = build_rollout(agent, spec, settings, annotator=annotator)
     chunks, v = plan_chunks(len(names), n_ep, settings.videos_per_task, rollout.batch)
     horizon = settings.horizons(rollout.env)
+    if rollout.env.horizon_scale != settings.horizon_scale:
+        raise ValueError(
+            f"the rollout runs horizons x {rollout.env.horizon_scale}; these settings ask"
+            f" for x {settings.horizon_scale}"
+        )
     if rollout.max_steps < horizon.max() or rollout.video_slots < v:
         raise ValueError(
             f"the rollout holds {rollout.max_steps} steps and {rollout.video_slots}"
@@ -567,6 +593,20 @@ def binomial_se(successes: int, n: int) -> float:
     return math.sqrt(p * (1.0 - p) / n)
 
 
+# Fractions of a task's (unscaled) horizon at which `summarize` reads the success rate.
+TIME_FRACTIONS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0)
+
+
+def success_within(
+    success: np.ndarray, steps: np.ndarray, horizon: float, fractions: Sequence[float]
+) -> list[float]:
+    """The fraction of episodes that succeeded within f * horizon control steps, per f.
+
+    success, steps: (n_episodes,) as `Episodes` (an episode ends at its success step)."""
+    ok, n = np.asarray(success, bool), np.asarray(steps)
+    return [float(np.mean(ok & (n <= f * horizon + 1e-9))) for f in fractions]
+
+
 def _mean_of(rows: list[dict]) -> dict:
     """Mean of task rates; its SE treats tasks as independent: sqrt(sum_i se_i^2) / T."""
     out = {
@@ -578,17 +618,29 @@ def _mean_of(rows: list[dict]) -> dict:
     }
     if all("subgoal_rate" in r for r in rows):
         out["subgoal_rate"] = float(np.mean([r["subgoal_rate"] for r in rows]))
+    if all("success_within" in r for r in rows):
+        out["success_within"] = np.mean([r["success_within"] for r in rows], 0).tolist()
     return out
 
 
 def summarize(
-    names: Sequence[str], success: np.ndarray, steps: np.ndarray, goals: np.ndarray | None = None
+    names: Sequence[str],
+    success: np.ndarray,
+    steps: np.ndarray,
+    goals: np.ndarray | None = None,
+    *,
+    control_hz: float = env_lib.TASK_HZ,
+    horizon_scale: float = 1.0,
 ) -> dict:
-    """{'tasks': per task row, 'suites': per suite mean, 'overall': mean over all tasks}.
+    """{'tasks': per task row, 'suites': per suite mean, 'overall': mean over all tasks,
+    'time_fractions': the f of each success_within}.
 
     success, steps: (n_tasks, n_episodes). A task row: episodes, successes, success_rate,
-    se (`binomial_se`), mean_steps, horizon, success_by_episode. Suite and overall rates
-    are means of their tasks' rates (LIBERO's convention), SE as `_mean_of`.
+    se (`binomial_se`), mean_steps, horizon (at 10 Hz, unscaled), success_by_episode,
+    steps_by_episode and success_within (the rate of success within f of the task's
+    unscaled horizon, for each f of TIME_FRACTIONS up to `horizon_scale`: still rising at
+    1 means more time would add successes). Suite and overall rates are means of their
+    tasks' rates (LIBERO's convention), SE as `_mean_of`.
     goals: (n_tasks, n_episodes, >= G) bool, the goals reached at some step (`Episodes`);
     adds to a task row subgoals (its G goals), subgoal_rates (G,) (the fraction of episodes
     that reached goal g) and subgoal_rate (the mean fraction of its goals an episode
@@ -599,10 +651,14 @@ def summarize(
         goals = np.asarray(goals, bool)
         if goals.shape[:2] != success.shape or goals.ndim != 3:
             raise ValueError(f"goals must be {success.shape + ('G',)}; got {goals.shape}")
+    fractions = [f for f in TIME_FRACTIONS if f <= horizon_scale + 1e-9]
+    if horizon_scale not in fractions:
+        fractions.append(float(horizon_scale))
     rows = {}
     for i, (name, ok, n) in enumerate(zip(names, success, steps)):
         task = tasks.get(name)
         k, e = int(ok.sum()), len(ok)
+        horizon = task.horizon * control_hz / env_lib.TASK_HZ
         rows[name] = {
             "suite": task.suite,
             "instruction": task.instruction,
@@ -613,6 +669,8 @@ def summarize(
             "mean_steps": float(np.mean(n)),
             "horizon": task.horizon,
             "success_by_episode": ok.astype(int).tolist(),
+            "steps_by_episode": n.astype(int).tolist(),
+            "success_within": success_within(ok, n, horizon, fractions),
         }
         if goals is not None:
             reached = goals[i, :, : len(task.goals)]
@@ -625,7 +683,12 @@ def summarize(
         s: _mean_of([r for r in rows.values() if r["suite"] == s])
         for s in dict.fromkeys(r["suite"] for r in rows.values())
     }
-    return {"tasks": rows, "suites": suites, "overall": _mean_of(list(rows.values()))}
+    return {
+        "tasks": rows,
+        "suites": suites,
+        "overall": _mean_of(list(rows.values())),
+        "time_fractions": fractions,
+    }
 
 
 def compare_to_generation(report: dict, dataset_info: dict) -> list[str]:
@@ -669,6 +732,13 @@ def format_table(report: dict) -> str:
             f"{s:<11} {r['successes']:>4}/{r['episodes']:<4} {r['success_rate']:>6.3f} "
             f"{r['se']:>6.3f}  ({r['tasks']} tasks){goals}"
         )
+    if "time_fractions" in report and "success_within" in report["overall"]:
+        fr = report["time_fractions"]
+        lines.append(
+            f"\n{'success by':<11} " + " ".join(f"{f:>5.2f}h" for f in fr) + "  (h: the horizon)"
+        )
+        for s, r in list(report["suites"].items()) + [("overall", report["overall"])]:
+            lines.append(f"{s:<11} " + " ".join(f"{x:>6.3f}" for x in r["success_within"]))
     t = report.get("timing")
     if t:
         lines.append(
@@ -682,6 +752,52 @@ def format_table(report: dict) -> str:
             "differs from generation by > 3 SE: " + ", ".join(report["generation_mismatch"])
         )
     return "\n".join(lines)
+
+
+def success_curve(report: dict, points: int = 121) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(t (points,) in units of the unscaled horizon, {suite or 'overall': (points,)}): the
+    mean over a suite's tasks of the fraction of episodes that succeeded by t, from the task
+    rows' steps_by_episode and success_by_episode (report: `summarize`'s, with settings)."""
+    scale = max(report.get("time_fractions") or [1.0])
+    t = np.linspace(0.0, scale, points)
+    hz = report.get("settings", {}).get("control_hz", env_lib.TASK_HZ)
+    per_task = {}
+    for name, r in report["tasks"].items():
+        horizon = r["horizon"] * hz / env_lib.TASK_HZ
+        ok = np.asarray(r["success_by_episode"], bool)
+        n = np.asarray(r["steps_by_episode"])
+        per_task[name] = np.mean(ok[None] & (n[None] <= t[:, None] * horizon + 1e-9), 1)
+    curves = {}
+    for s in report["suites"]:
+        curves[s] = np.mean([c for k, c in per_task.items() if report["tasks"][k]["suite"] == s], 0)
+    curves["overall"] = np.mean(list(per_task.values()), 0)
+    return t, curves
+
+
+def plot_success_by_time(report: dict, png_path: str) -> str:
+    """Success against time as a fraction of the horizon, one line per suite and overall
+    (`success_curve`); a curve still rising at 1 says the horizon cuts successes off.
+    Written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t, curves = success_curve(report)
+    fig, ax = plt.subplots(figsize=(5.2, 3.4))
+    for name, c in curves.items():
+        ax.plot(t, c, lw=2.0 if name == "overall" else 1.2, label=name)
+    ax.axvline(1.0, color="k", lw=0.8, ls="--")
+    ax.set_xlabel("time / the task's horizon")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with fileio.atomic_path(png_path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    return png_path
 
 
 def write_json(path: str, obj: Any) -> None:
@@ -809,7 +925,14 @@ def evaluate(
     episodes = run_episodes(
         agent, spec, settings, annotator=annotator, rollout=rollout, progress=progress
     )
-    report = summarize(settings.tasks, episodes.success, episodes.steps, episodes.goals)
+    report = summarize(
+        settings.tasks,
+        episodes.success,
+        episodes.steps,
+        episodes.goals,
+        control_hz=settings.control_hz,
+        horizon_scale=settings.horizon_scale,
+    )
     report.update(
         policy=agent.name,
         settings=dataclasses.asdict(settings),
@@ -824,6 +947,9 @@ def evaluate(
     if out_dir is not None:
         for name, paths in write_videos(out_dir, episodes, settings, spec).items():
             report["tasks"][name]["videos"] = paths
+        report["success_by_time_plot"] = plot_success_by_time(
+            report, os.path.join(out_dir, SUCCESS_PLOT)
+        )
         write_json(os.path.join(out_dir, REPORT_FILE), report)
     return EvalResult(report, episodes, rollout)
 

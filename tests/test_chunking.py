@@ -257,3 +257,57 @@ def test_vla_agent_executes_chunks_receding_horizon_in_an_env_batch():
                 acts[3, 0, 0], (w * [30.0, 210.0]).sum() / w.sum(), rtol=1e-5
             )
     assert calls and all(c == (3, 5) for c in calls)  # (ee_pos, gripper_state) per env
+
+
+def test_snap_gripper_picks_the_nearest_level_and_leaves_the_arm():
+    a = jnp.array([[0.1, -0.2, 0.3, 0, 0, 0.5, -0.4], [0, 0, 0, 0, 0, 0, 0.64]], jnp.float32)
+    out = np.asarray(H.snap_gripper(a, (-1.0, 0.3, 1.0)))
+    np.testing.assert_array_equal(out[:, :6], np.asarray(a)[:, :6])
+    # -0.4: 0.6 from -1, 0.7 from 0.3; 0.64: 0.34 from 0.3, 0.36 from 1
+    np.testing.assert_allclose(out[:, 6], [-1.0, 0.3])
+    np.testing.assert_allclose(np.asarray(H.snap_gripper(a, (-1.0, 1.0)))[:, 6], [-1.0, 1.0])
+    assert H.snap_gripper(a, ()) is a
+    chunks = jnp.tile(a[:, None], (1, 4, 1))  # (B, K, 7): every step snapped alike
+    np.testing.assert_allclose(
+        np.asarray(H.snap_gripper(chunks, (-1.0, 1.0)))[:, :, 6], [[-1.0] * 4, [1.0] * 4]
+    )
+
+
+def test_vla_agent_snaps_the_ensembled_gripper_command():
+    """Two chunks' gripper entries -1 and +1 ensemble (weights 1, e^-m) to a value in
+    between; the agent with levels (-1, 1) executes its nearest level, the arm unchanged."""
+    import types
+
+    from oat_jax import evaluate as ev
+    from oat_jax.observation import Observation
+
+    class StandIn:
+        chunk, needs_masks, needs_gripper, state = 2, False, False, ()
+        cfg = types.SimpleNamespace(proprio=False)
+
+        def apply(self, params, obs):
+            # a plan at step t: gripper -1 at t = 0, +1 at t = 1; arm dims 0.5
+            sign = jnp.where(obs.images[:, 0, 0, 0] > 0, 1.0, -1.0)
+            arm = jnp.full((obs.images.shape[0], 2, 6), 0.5)
+            return jnp.concatenate(
+                [arm, jnp.broadcast_to(sign[:, None, None], (sign.shape[0], 2, 1))], -1
+            )
+
+        def prompt_tokens(self, instructions):
+            return np.zeros((len(instructions), 2), np.int32), np.ones((len(instructions), 2), bool)
+
+    ids, mask = StandIn().prompt_tokens(["a"])
+    for m, levels, want in [(0.1, (), None), (0.1, (-1.0, 1.0), -1.0), (-2.0, (-1.0, 1.0), 1.0)]:
+        agent = ev.vla_agent(StandIn(), execute=1, ensemble_coef=m, gripper_levels=levels)
+        carry = agent.init((), jnp.zeros(1), None)
+        for t in range(2):
+            obs = Observation(images=jnp.full((1, 4, 4, 3), t, jnp.uint8))
+            carry, a = agent.act((), carry, None, lambda: obs, ids, mask)
+        a = np.asarray(a)[0]
+        np.testing.assert_allclose(a[:6], 0.5)
+        w = np.exp(-m * np.arange(2))  # step 1: chunks of steps 0 (-1) and 1 (+1)
+        raw = (w * [-1.0, 1.0]).sum() / w.sum()
+        assert 0 < abs(raw) < 1
+        np.testing.assert_allclose(a[6], raw if want is None else want, rtol=1e-5)
+        if want is not None:
+            assert np.sign(raw) == want

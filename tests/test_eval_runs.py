@@ -65,6 +65,9 @@ def test_a_second_run_with_the_same_settings_gets_its_own_folder(tmp_path):
     assert eval_cli.run_folder(w, "expert", None, ("goal/3",), 0, 2) == os.path.join(
         w, "eval", "expert_goal3_s0_e2"
     )
+    assert eval_cli.run_folder(w, "vla", 200, SPATIAL, 3, 50, 1.5) == os.path.join(
+        w, "eval", "vla_step200_spatial_s3_e50_h1.5"
+    )
 
 
 def test_an_out_holding_a_report_is_refused_and_kept(tmp_path):
@@ -192,3 +195,14 @@ def test_non_finite_weights_are_refused_naming_the_first():
         "run step 5 has non-finite weights in 2 arrays (first llm/b); a "
         "diverged run's checkpoint is not evaluated"
     )
+
+
+def test_gripper_levels_parse_and_bad_entries_are_named():
+    assert eval_cli.gripper_levels("") == ()
+    assert eval_cli.gripper_levels("-1, 0.3,1") == (-1.0, 0.3, 1.0)
+    with pytest.raises(OatError, match=r"--gripper_levels: 'x' is not a number"):
+        eval_cli.gripper_levels("-1,x")
+    with pytest.raises(OatError, match=r"--gripper_levels: 2.0 is outside the action range"):
+        eval_cli.gripper_levels("-1,2")
+    with pytest.raises(OatError, match="applies to --policy=vla only"):
+        eval_cli.main(["--policy=expert", "--gripper_levels=-1,1", "--tasks=spatial/0"])

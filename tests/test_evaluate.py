@@ -199,6 +199,44 @@ def test_summary_against_hand_computation():
     assert "goals" not in table  # no subgoal columns without goals
 
 
+def test_success_by_time_against_hand_computation(tmp_path):
+    # spatial/0's horizon is 120 steps at 10 Hz, goal/7's 80 (tasks._HORIZON)
+    names = ["spatial/0", "goal/7"]
+    assert [tasks.get(n).horizon for n in names] == [120, 80]
+    success = np.array([[1, 1, 1, 0], [1, 1, 0, 0]], bool)
+    steps = np.array([[30, 61, 150, 240], [20, 100, 160, 160]])
+    r = ev.summarize(names, success, steps, horizon_scale=2.0)
+    assert r["time_fractions"] == [0.25, 0.5, 0.75, 1.0, 1.5, 2.0]
+    sp, goal = r["tasks"]["spatial/0"], r["tasks"]["goal/7"]
+    assert sp["steps_by_episode"] == [30, 61, 150, 240]
+    # 30 <= 30; 61 > 60 until 90; 150 <= 180: 1, 1, 2, 2, 3, 3 of 4
+    assert sp["success_within"] == [0.25, 0.25, 0.5, 0.5, 0.75, 0.75]
+    # 20 <= 20; 100 <= 120 (1.5 h)
+    assert goal["success_within"] == [0.25, 0.25, 0.25, 0.25, 0.5, 0.5]
+    assert r["overall"]["success_within"] == pytest.approx([0.25, 0.25, 0.375, 0.375, 0.625, 0.625])
+    assert r["suites"]["goal"]["success_within"] == goal["success_within"]
+    # at 20 Hz a step is half the time: the horizon is 240 steps
+    r20 = ev.summarize(names, success, steps, control_hz=20.0, horizon_scale=1.0)
+    assert r20["time_fractions"] == [0.25, 0.5, 0.75, 1.0]
+    assert r20["tasks"]["spatial/0"]["success_within"] == [0.25, 0.5, 0.75, 0.75]
+    # a scale off the grid is read too; the table prints every fraction
+    r3 = ev.summarize(names, success, steps, horizon_scale=1.2)
+    assert r3["time_fractions"] == [0.25, 0.5, 0.75, 1.0, 1.2]
+    table = ev.format_table(r)
+    assert " 2.00h" in table and "0.625" in table
+    # the curve: at t = 1.5 the table's value; at t = 0 nothing
+    r["settings"] = {"control_hz": 10.0}
+    t, curves = ev.success_curve(r, points=9)  # t = 0, 0.25, ..., 2.0
+    np.testing.assert_allclose(t, np.linspace(0, 2, 9))
+    np.testing.assert_allclose(
+        curves["overall"][[0, 1, 2, 3, 4, 6, 8]], [0, 0.25, 0.25, 0.375, 0.375, 0.625, 0.625]
+    )
+    np.testing.assert_allclose(curves["spatial"][[1, 2, 8]], [0.25, 0.25, 0.75])
+    png = ev.plot_success_by_time(r, str(tmp_path / "s.png"))
+    with open(png, "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
 def test_subgoal_rates_against_hand_computation():
     names = ["long/0", "spatial/0"]
     success = np.array([[0, 1, 0, 0], [1, 0, 0, 1]], bool)
@@ -248,6 +286,9 @@ def test_cli_report_table_and_videos(trained, vla_run):
         raw = np.repeat(np.repeat(rec["frames"], 4, 1), 4, 2).astype(float)
         assert np.abs(frames[:, 20:, : 4 * SIZE].astype(float) - raw[:, 20:]).mean() < 6.0
         assert rel.endswith("_success.mp4" if ep.success[t, 0] else "_failure.mp4")
+        assert report["tasks"][name]["steps_by_episode"] == ep.steps[t].tolist()
+    assert os.path.isfile(os.path.join(out, ev.SUCCESS_PLOT))
+    assert "success by" in text
 
 
 @pytest.mark.slow
@@ -334,6 +375,9 @@ def test_batched_equals_single_env_evals_and_same_seed_same_numbers(vla_run):
             for e in range(EPISODES):
                 np.testing.assert_array_equal(again.actions[i][e], ep.actions[t][e])
     assert rollout.compile_s == result.episodes.timing["compile_s"]  # never recompiled
+    longer = ev.EvalSettings(tasks=TASKS, episodes_per_task=1, horizon_scale=2.0)
+    with pytest.raises(ValueError, match="rollout runs horizons x 1.0"):
+        ev.run_episodes(agent, spec, longer, rollout=rollout, progress=False)
 
 
 # ----------------------------------------------------------------- refusals

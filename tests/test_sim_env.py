@@ -222,6 +222,17 @@ def test_step_semantics(env, fns, state0):
 def test_env_rejects_bad_rates():
     with pytest.raises(ValueError, match="substeps"):
         env_lib.Env(control_hz=10.0, substeps=7)
+    with pytest.raises(ValueError, match="horizon_scale must be > 0"):
+        env_lib.Env(horizon_scale=0.0)
+
+
+def test_horizon_scale_multiplies_each_tasks_horizon(env):
+    base = np.asarray(env.table.horizon)
+    np.testing.assert_array_equal(np.asarray(env.horizon), base)  # 10 Hz, scale 1
+    longer = env_lib.Env(image_size=8, horizon_scale=1.25)
+    np.testing.assert_array_equal(np.asarray(longer.horizon), np.ceil(base * 1.25))
+    fast = env_lib.Env(image_size=8, control_hz=20.0, horizon_scale=0.5)
+    np.testing.assert_array_equal(np.asarray(fast.horizon), base)  # 2x the steps, half the time
 
 
 @pytest.mark.slow

@@ -484,6 +484,19 @@ def chunk_action(
     return jnp.einsum("n,nba->ba", w, picked) / jnp.sum(w)
 
 
+def snap_gripper(actions: jax.Array, levels: tuple[float, ...]) -> jax.Array:
+    """actions `(..., A)` with the last dimension (the gripper command) replaced by the
+    nearest of `levels` (ties: the first). OpenVLA-OFT binarises LIBERO's gripper (levels
+    -1, 1) because an averaged or hesitant command half-closes the jaws; the simulator's
+    expert commands -1, 0.3 (pushing) and 1. No levels: unchanged."""
+    if not levels:
+        return actions
+    lv = jnp.asarray(levels, actions.dtype)
+    g = actions[..., -1:]
+    nearest = lv[jnp.argmin(jnp.abs(g - lv), axis=-1)]
+    return actions.at[..., -1].set(nearest)
+
+
 __all__ = [
     "ACTION_HEADS",
     "CHUNKED_HEADS",
@@ -508,4 +521,5 @@ __all__ = [
     "init_buffer",
     "push_chunk",
     "chunk_action",
+    "snap_gripper",
 ]

@@ -8,7 +8,7 @@ API
   column, y = row, origin top-left, at ``Env.image_size``), ``gripper_visible`` (B,) bool,
   ``ee_pos`` (B, 3) TCP world position, ``ee_yaw`` (B,), ``gripper_state`` (B, 2) finger
   slides (m, 0 = closed, ``scene.FINGER_OPEN`` = open).
-- ``Env(model=None, image_size=224, control_hz=10.0, substeps=None)`` with
+- ``Env(model=None, image_size=224, control_hz=10.0, substeps=None, horizon_scale=1.0)`` with
   ``reset(rng, task_ids (B,)) -> State``, ``reset_to(qpos (B, nq), task_ids (B,)) -> State``
   (e.g. with ``tasks.eval_init_states``), ``step(state, action (B, 7)) -> State``,
   ``project(points (..., 3)) -> (px (..., 2), visible (...))``. All are pure and jit-able
@@ -29,7 +29,8 @@ finger's target is ``FINGER_OPEN * (1 - g) / 2``).
 
 Physics: ``scene.TIMESTEP`` (0.01 s, implicitfast), so 10 substeps per control step at 10 Hz.
 ``done = success | t >= horizon``; once done, ``step`` returns the state unchanged. Horizons
-are defined at 10 Hz (``tasks.Task.horizon``) and scale with ``control_hz``.
+are defined at 10 Hz (``tasks.Task.horizon``) and scale with ``control_hz``; ``horizon_scale``
+multiplies them (a diagnostic: would more time help? The benchmark is at 1).
 ``gripper_visible`` is "in front of the camera and inside the image" (occlusion ignored).
 """
 
@@ -101,7 +102,8 @@ class Env:
     model: the scene's MjModel (default ``scene.build_model()``; pass a copy to change solver
     options or the timestep, not the bodies: tasks index the default scene's addresses).
     image_size: int or (H, W) of the images ``gripper_px`` refers to. substeps: physics steps
-    per control step (default ``1 / (control_hz * timestep)``)."""
+    per control step (default ``1 / (control_hz * timestep)``). horizon_scale: each task's
+    horizon times this (rounded up)."""
 
     def __init__(
         self,
@@ -109,7 +111,10 @@ class Env:
         image_size: int | tuple[int, int] = 224,
         control_hz: float = 10.0,
         substeps: int | None = None,
+        horizon_scale: float = 1.0,
     ):
+        if not horizon_scale > 0:
+            raise ValueError(f"horizon_scale must be > 0; got {horizon_scale}")
         self.mj_model = scene.build_model() if model is None else model
         self.model = mjx.put_model(self.mj_model)
         dt = float(self.mj_model.opt.timestep)
@@ -126,7 +131,9 @@ class Env:
         self.image_size = (int(h), int(w))
         self.info = scene.scene_info(model)
         self.table = tasks.task_table()
-        self.horizon = jnp.ceil(self.table.horizon * (control_hz / TASK_HZ)).astype(jnp.int32)
+        self.horizon_scale = float(horizon_scale)
+        scale = (control_hz / TASK_HZ) * self.horizon_scale
+        self.horizon = jnp.ceil(self.table.horizon * scale).astype(jnp.int32)
         d = mujoco.MjData(self.mj_model)
         mujoco.mj_forward(self.mj_model, d)  # cam_xpos comes from mj_camlight
         cam = self.info.camera_id
