@@ -785,6 +785,8 @@ def plot_success_by_time(report: dict, png_path: str) -> str:
 
     t, curves = success_curve(report)
     fig, ax = plt.subplots(figsize=(5.2, 3.4))
+    if len(curves) == 2:  # one suite: its curve is the overall one
+        curves.pop("overall")
     for name, c in curves.items():
         ax.plot(t, c, lw=2.0 if name == "overall" else 1.2, label=name)
     ax.axvline(1.0, color="k", lw=0.8, ls="--")
