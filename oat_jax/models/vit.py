@@ -140,6 +140,11 @@ VARIANTS: dict[str, ViTConfig] = {
     "vit-nano4": ViTConfig(
         width=32, depth=2, num_heads=2, mlp_dim=128, patch_size=4, image_size=64
     ),
+    # The same at 96 px: 6 px patches keep the 16x16 grid (the tokenizers' inputs), so only
+    # the pixels per patch change (the image-resolution factor at CPU scale).
+    "vit-nano6": ViTConfig(
+        width=32, depth=2, num_heads=2, mlp_dim=128, patch_size=6, image_size=96
+    ),
     # CPU tests: 8x8 grid of 8 px patches, with registers and LayerScale to exercise both.
     "vit-tiny-test": ViTConfig(
         width=32,
