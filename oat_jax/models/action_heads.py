@@ -486,9 +486,10 @@ def chunk_action(
 
 def snap_gripper(actions: jax.Array, levels: tuple[float, ...]) -> jax.Array:
     """actions `(..., A)` with the last dimension (the gripper command) replaced by the
-    nearest of `levels` (ties: the first). OpenVLA-OFT binarises LIBERO's gripper (levels
-    -1, 1) because an averaged or hesitant command half-closes the jaws; the simulator's
-    expert commands -1, 0.3 (pushing) and 1. No levels: unchanged."""
+    nearest of `levels` (ties: the first). Where ensembled chunks disagree the executed
+    command lies between open and closed; the levels decide when the jaws close fully.
+    OpenVLA-OFT binarises LIBERO's gripper (-1, 1); the simulator's expert commands -1, 0.3
+    (pushing) and 1. No levels: unchanged."""
     if not levels:
         return actions
     lv = jnp.asarray(levels, actions.dtype)
