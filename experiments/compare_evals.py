@@ -52,19 +52,15 @@ def compare(a: dict, b: dict) -> dict:
     (means of task rates, as `evaluate.summarize`), diff (rate_b - rate_a), b_only, a_only
     (discordant episodes), p (`mcnemar_exact_p`)."""
     check_paired(a, b)
-    groups: dict[str, list[str]] = {}
-    for name, row in a["tasks"].items():
-        groups.setdefault(row["suite"], []).append(name)
-    groups_all = {**groups, "overall": list(a["tasks"])}
-    out: dict = {"suites": {}}
-    for g, names in groups_all.items():
+
+    def row(names: list[str]) -> dict:
         xa = [np.asarray(a["tasks"][n]["success_by_episode"], bool) for n in names]
         xb = [np.asarray(b["tasks"][n]["success_by_episode"], bool) for n in names]
         b_only = int(sum((y & ~x).sum() for x, y in zip(xa, xb)))
         a_only = int(sum((x & ~y).sum() for x, y in zip(xa, xb)))
         rate_a = float(np.mean([x.mean() for x in xa]))
         rate_b = float(np.mean([y.mean() for y in xb]))
-        row = {
+        return {
             "tasks": len(names),
             "episodes": int(sum(len(x) for x in xa)),
             "rate_a": rate_a,
@@ -74,11 +70,14 @@ def compare(a: dict, b: dict) -> dict:
             "a_only": a_only,
             "p": mcnemar_exact_p(b_only, a_only),
         }
-        if g == "overall":
-            out["overall"] = row
-        else:
-            out["suites"][g] = row
-    return out
+
+    suites: dict[str, list[str]] = {}
+    for name, r in a["tasks"].items():
+        suites.setdefault(r["suite"], []).append(name)
+    return {
+        "suites": {s: row(names) for s, names in suites.items()},
+        "overall": row(list(a["tasks"])),
+    }
 
 
 def format_table(cmp: dict) -> str:

@@ -764,9 +764,9 @@ def success_curve(report: dict, points: int = 121) -> tuple[np.ndarray, dict[str
     per_task = {}
     for name, r in report["tasks"].items():
         horizon = r["horizon"] * hz / env_lib.TASK_HZ
-        ok = np.asarray(r["success_by_episode"], bool)
-        n = np.asarray(r["steps_by_episode"])
-        per_task[name] = np.mean(ok[None] & (n[None] <= t[:, None] * horizon + 1e-9), 1)
+        per_task[name] = np.asarray(
+            success_within(r["success_by_episode"], r["steps_by_episode"], horizon, t)
+        )
     curves = {}
     for s in report["suites"]:
         curves[s] = np.mean([c for k, c in per_task.items() if report["tasks"][k]["suite"] == s], 0)
