@@ -145,6 +145,10 @@ VARIANTS: dict[str, ViTConfig] = {
     "vit-nano6": ViTConfig(
         width=32, depth=2, num_heads=2, mlp_dim=128, patch_size=6, image_size=96
     ),
+    # The model-size factor at CPU scale: vit-nano4 twice as wide and twice as deep.
+    "vit-micro4": ViTConfig(
+        width=64, depth=4, num_heads=2, mlp_dim=256, patch_size=4, image_size=64
+    ),
     # CPU tests: 8x8 grid of 8 px patches, with registers and LayerScale to exercise both.
     "vit-tiny-test": ViTConfig(
         width=32,
