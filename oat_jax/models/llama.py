@@ -152,7 +152,7 @@ VARIANTS: dict[str, LlamaConfig] = {
         intermediate_size=384,
         max_positions=512,
     ),
-    # The model-size factor at CPU scale: llama-mini twice as wide, and twice as deep.
+    # The model-size factor at CPU scale: llama-mini twice as wide.
     "llama-mini-wide": LlamaConfig(
         vocab_size=32064,
         hidden_size=256,
@@ -160,15 +160,6 @@ VARIANTS: dict[str, LlamaConfig] = {
         num_heads=4,
         num_kv_heads=4,
         intermediate_size=768,
-        max_positions=512,
-    ),
-    "llama-mini-deep": LlamaConfig(
-        vocab_size=32064,
-        hidden_size=128,
-        num_layers=8,
-        num_heads=4,
-        num_kv_heads=4,
-        intermediate_size=384,
         max_positions=512,
     ),
     "llama-tiny-test": LlamaConfig(
