@@ -101,6 +101,17 @@ class LlamaConfig:
         return jnp.dtype(self.param_dtype)
 
 
+# llama-mini below: the CPU-scale LLM, which its size variant changes.
+_MINI = LlamaConfig(
+    vocab_size=32064,
+    hidden_size=128,
+    num_layers=4,
+    num_heads=4,
+    num_kv_heads=4,
+    intermediate_size=384,
+    max_positions=512,
+)
+
 VARIANTS: dict[str, LlamaConfig] = {
     # Llama-2-7B as OpenVLA uses it: vocab 32000 padded to a multiple of 64 (32064).
     # Llama-2-7b-hf has rms_norm_eps 1e-5; max_positions is OpenVLA's llm_max_length.
@@ -143,25 +154,9 @@ VARIANTS: dict[str, LlamaConfig] = {
         max_positions=1024,
     ),
     # CPU-scale claims experiment: the LLM dominates the step, as Llama-2-7B does in OpenVLA.
-    "llama-mini": LlamaConfig(
-        vocab_size=32064,
-        hidden_size=128,
-        num_layers=4,
-        num_heads=4,
-        num_kv_heads=4,
-        intermediate_size=384,
-        max_positions=512,
-    ),
+    "llama-mini": _MINI,
     # The model-size factor at CPU scale: llama-mini twice as wide.
-    "llama-mini-wide": LlamaConfig(
-        vocab_size=32064,
-        hidden_size=256,
-        num_layers=4,
-        num_heads=4,
-        num_kv_heads=4,
-        intermediate_size=768,
-        max_positions=512,
-    ),
+    "llama-mini-wide": dataclasses.replace(_MINI, hidden_size=256, intermediate_size=768),
     "llama-tiny-test": LlamaConfig(
         vocab_size=256,
         hidden_size=32,

@@ -95,6 +95,9 @@ class ViTConfig:
         return int(self.class_token) + self.reg_tokens
 
 
+# vit-nano4 below: the CPU-scale ViT, which its resolution and size variants change.
+_NANO4 = ViTConfig(width=32, depth=2, num_heads=2, mlp_dim=128, patch_size=4, image_size=64)
+
 VARIANTS: dict[str, ViTConfig] = {
     # timm vit_large_patch14_reg4_dinov2 (OpenVLA `featurizer`).
     "dinov2-l14-reg4": ViTConfig(
@@ -137,18 +140,12 @@ VARIANTS: dict[str, ViTConfig] = {
     ),
     # CPU-scale claims experiment: 4 px patches, so 64 px gives the paper's 256 patches
     # (16x16) at a cost small beside the LLM's, as DINOv2+SigLIP is beside Llama-2-7B.
-    "vit-nano4": ViTConfig(
-        width=32, depth=2, num_heads=2, mlp_dim=128, patch_size=4, image_size=64
-    ),
+    "vit-nano4": _NANO4,
     # The same at 96 px: 6 px patches keep the 16x16 grid (the tokenizers' inputs), so only
     # the pixels per patch change (the image-resolution factor at CPU scale).
-    "vit-nano6": ViTConfig(
-        width=32, depth=2, num_heads=2, mlp_dim=128, patch_size=6, image_size=96
-    ),
+    "vit-nano6": dataclasses.replace(_NANO4, patch_size=6, image_size=96),
     # The model-size factor at CPU scale: vit-nano4 twice as wide and twice as deep.
-    "vit-micro4": ViTConfig(
-        width=64, depth=4, num_heads=2, mlp_dim=256, patch_size=4, image_size=64
-    ),
+    "vit-micro4": dataclasses.replace(_NANO4, width=64, depth=4, mlp_dim=256),
     # CPU tests: 8x8 grid of 8 px patches, with registers and LayerScale to exercise both.
     "vit-tiny-test": ViTConfig(
         width=32,
