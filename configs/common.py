@@ -92,6 +92,7 @@ def base() -> ml_collections.ConfigDict:
     gen.batch_size = 8
     gen.videos = True  # one mp4 per task beside the task files (needs ffmpeg)
     gen.wrist = False  # also render the gripper's wrist camera
+    gen.drop_rate = 0.0  # fraction of demos that recover from a drop (sim.generate)
     gen.into_existing = False  # True: generate into an existing folder of your own
 
     c.tokenizer = t = ml_collections.ConfigDict()

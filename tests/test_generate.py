@@ -251,6 +251,7 @@ def test_config_kwargs_from_a_training_config():
         batch_size=5,
         videos=False,
         wrist=False,
+        drop_rate=0.0,
     )
     c.data.generate.resolution = 64
     assert gen.config_kwargs(c)["resolution"] == 64

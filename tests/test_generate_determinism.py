@@ -107,6 +107,7 @@ def test_episode_keys_depend_on_seed_task_and_attempt_only():
         ({"seed": 4}, "seed: 3 recorded vs 4 asked"),
         ({"demos_per_task": 3}, "demos_per_task: 2 recorded vs 3 asked"),
         ({"resolution": 64}, "resolution: 32 recorded vs 64 asked"),
+        ({"drop_rate": 0.5}, "drop_rate: 0.0 recorded vs 0.5 asked"),
         (
             {"task_names": ["spatial/0", "goal/1"]},
             "tasks: only recorded [spatial/1], only asked [goal/1]",

@@ -3,7 +3,7 @@
 CLI:
     python -m oat_jax.sim.generate --suites=spatial,object,goal,long --demos_per_task=50 \\
         --resolution=224 --out=DIR [--seed=0 --batch_size=64 --max_attempts=3 --tasks=... \
-        --wrist=1]
+        --wrist=1 --drop_rate=0.5]
 
 Python: `generate(suites, demos_per_task, resolution, out, seed, batch_size) -> summary`.
 
@@ -14,7 +14,10 @@ needs, scaled by its success rate so far) run the scripted expert (`sim.expert`)
 `scene.WRIST_CAMERA_NAME`, at the same resolution), so the host only receives finished
 frames. Observations are recorded before each action, LIBERO style: demo length T = number
 of actions, obs[t] is what the expert saw when it chose actions[t]; the expert's start pause
-is left out (`START_PAUSE`). Only successful episodes
+is left out (`START_PAUSE`). With `drop_rate`, that fraction of episodes has the jaws
+forced open once while the expert carries the object (`drop_step`): the expert, closed loop
+on the object, picks it up again, and the recorded actions stay the expert's own, so the
+demos show recoveries and never the drop. Only successful episodes
 are kept; a task is topped up until it has `demos_per_task` of them or has used
 `max_attempts * demos_per_task` episodes.
 
@@ -54,7 +57,7 @@ import time
 import warnings
 import zlib
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -85,11 +88,12 @@ DATA_SETTINGS = (
     "seeding",
     "wrist",
     "start_pause",
+    "drop_rate",
 )
 # Settings added after datasets were recorded without them: a folder that lacks one was
 # generated with this value (so it stays valid for calls that keep the default, and is
 # refused by calls that do not).
-SETTING_DEFAULTS = {"wrist": False, "start_pause": "recorded"}
+SETTING_DEFAULTS = {"wrist": False, "start_pause": "recorded", "drop_rate": 0.0}
 # The expert waits a random 0-4 steps before it moves (`expert.START`). Those steps are not
 # recorded, as OpenVLA's LIBERO regeneration drops no-op steps: at the initial state the
 # demos would otherwise mostly say "stay", and a policy that re-plans every step stalls there
@@ -106,6 +110,14 @@ _FRAME_KEYS = (
     hdf5.STATES,
     hdf5.ACTIONS,
 )
+# The injected drop (`drop_rate`): the jaws are forced open for DROP_STEPS control steps from
+# a step of the expert's lifting or carrying drawn per episode from 1..DROP_WINDOW, so both
+# slips as the jaws lift and drops on the way happen. One step opens them fully; the expert
+# sees the object go within two and commands them open itself, so the third is a margin.
+DROP_STEPS = 3
+DROP_WINDOW = 8
+_DROP_SALT = 0xD809  # folds the episode key into the drop's own draws
+_HOLDING = (expert_lib.LIFT, expert_lib.CARRY)
 
 
 # ---- naming ------------------------------------------------------------------------------
@@ -137,16 +149,58 @@ def _act_own_key(expert_state, env_state, key):
     return _unone(expert_lib.expert_act(_one(expert_state), _one(env_state), key))
 
 
+class Drop(NamedTuple):
+    """Per-env state of the injected drop, (B,) arrays: `held` control steps the expert has
+    spent lifting or carrying since it last did neither, `left` forced-open steps still to
+    run, `used` whether the episode's drop has happened."""
+
+    held: jax.Array
+    left: jax.Array
+    used: jax.Array
+
+
+def no_drop(batch: int) -> Drop:
+    """The drop state of `batch` fresh episodes."""
+    return Drop(jnp.zeros(batch, jnp.int32), jnp.zeros(batch, jnp.int32), jnp.zeros(batch, bool))
+
+
+def drop_plan(run_keys: jax.Array, drop_rate: float) -> tuple[jax.Array, jax.Array]:
+    """(B,) episode run keys -> ((B,) bool: the episode gets a drop, (B,) int32: at which
+    step of holding, 1..DROP_WINDOW), drawn from each episode's own key."""
+    k = jax.vmap(lambda key: jax.random.split(jax.random.fold_in(key, _DROP_SALT)))(run_keys)
+    armed = jax.vmap(jax.random.uniform)(k[:, 0]) < drop_rate
+    at = jax.vmap(lambda key: jax.random.randint(key, (), 1, DROP_WINDOW + 1))(k[:, 1])
+    return armed, at
+
+
+def drop_step(
+    d: Drop, phase: jax.Array, armed: jax.Array, at: jax.Array, grip: jax.Array
+) -> tuple[Drop, jax.Array]:
+    """One control step of the drop: (state, (B,) the expert's phase this step's action comes
+    from, `drop_plan`'s armed and at, (B,) the expert's gripper command) -> (next state, (B,)
+    the gripper command to execute: -1 (open) while the drop runs, else the expert's)."""
+    holding = functools.reduce(jnp.logical_or, [phase == p for p in _HOLDING])
+    held = jnp.where(holding, d.held + 1, 0)
+    start = armed & ~d.used & (held == at)
+    left = jnp.where(start, DROP_STEPS, d.left)
+    executed = jnp.where(left > 0, -1.0, grip)
+    return Drop(held, jnp.maximum(left - 1, 0), d.used | start), executed
+
+
 def make_chunk_fn(
     env: env_lib.Env,
     renderer: render_lib.Renderer,
     steps: int = CHUNK_STEPS,
     wrist_renderer: render_lib.Renderer | None = None,
+    drop_rate: float = 0.0,
 ):
-    """Returns jit((env_state, expert_state, run_keys, t0) -> (env_state, expert_state, frames)).
+    """Returns jit((env_state, expert_state, drop, run_keys, t0) -> (env_state, expert_state,
+    drop, frames)).
 
     run_keys: (B,) per-episode keys; the expert's noise at control step t of env b is drawn
     from fold_in(run_keys[b], t), so it depends on the episode alone, not on its batch.
+    drop: `Drop` (start from `no_drop`); with drop_rate > 0 the executed gripper command
+    follows `drop_step`, while the recorded action stays the expert's.
     frames: schema key -> (steps, B, ...) array of the observations *before* each step and
     the action taken, plus "live" (steps, B) bool: the frame belongs to the episode's record
     (the env was not done before that step, and the expert was not in its start pause,
@@ -159,11 +213,15 @@ def make_chunk_fn(
     act = jax.vmap(_act_own_key)
 
     def step(carry, t):
-        s, e, run_keys = carry
+        s, e, d, run_keys = carry
         rgb, geom_id, _ = render_lib.render_batch(renderer, s.data)
-        paused = e.phase == expert_lib.START  # the phase this step's action comes from
+        phase = e.phase  # the phase this step's action comes from
         e, action = act(e, s, jax.vmap(jax.random.fold_in, in_axes=(0, None))(run_keys, t))
         action = jnp.clip(action, -1.0, 1.0)
+        executed = action
+        if drop_rate > 0:
+            d, grip = drop_step(d, phase, *drop_plan(run_keys, drop_rate), action[:, 6])
+            executed = action.at[:, 6].set(grip)
         frame = {
             hdf5.AGENTVIEW_RGB: rgb,
             hdf5.AGENTVIEW_SEG: seg_lut[geom_id + 1],
@@ -174,18 +232,20 @@ def make_chunk_fn(
             hdf5.GRIPPER_STATES: s.gripper_state.astype(jnp.float32),
             hdf5.STATES: jnp.concatenate([s.data.qpos, s.data.qvel], -1).astype(jnp.float32),
             hdf5.ACTIONS: action.astype(jnp.float32),
-            "live": ~s.done & ~paused,
+            "live": ~s.done & (phase != expert_lib.START),
         }
         if wrist_renderer is not None:
             frame[hdf5.EYE_IN_HAND_RGB] = render_lib.render_batch(wrist_renderer, s.data)[0]
-        return (env.step(s, action), e, run_keys), frame
+        return (env.step(s, executed), e, d, run_keys), frame
 
     @jax.jit
-    def chunk(env_state, expert_state, run_keys, t0):
-        (s, e, _), frames = jax.lax.scan(
-            step, (env_state, expert_state, run_keys), t0 + jnp.arange(steps, dtype=jnp.uint32)
+    def chunk(env_state, expert_state, drop, run_keys, t0):
+        (s, e, d, _), frames = jax.lax.scan(
+            step,
+            (env_state, expert_state, drop, run_keys),
+            t0 + jnp.arange(steps, dtype=jnp.uint32),
         )
-        return s, e, frames
+        return s, e, d, frames
 
     return chunk
 
@@ -223,17 +283,18 @@ def episode_keys(task_keys: jax.Array, attempts: jax.Array) -> jax.Array:
 
 def rollout_batch(
     reset_fn, chunk_fn, keys: jax.Array, task_ids: np.ndarray, max_steps: int
-) -> tuple[list[dict[str, np.ndarray]], np.ndarray]:
+) -> tuple[list[dict[str, np.ndarray]], np.ndarray, np.ndarray]:
     """Runs one batch to completion (every env done, or max_steps); keys: (B,) episode keys.
 
-    Returns (episodes, success): per env a dict of schema key -> (T_b, ...) numpy arrays
-    (T_b = actions taken), and (B,) bool success.
+    Returns (episodes, success, dropped): per env a dict of schema key -> (T_b, ...) numpy
+    arrays (T_b = actions taken), (B,) bool success, and (B,) bool: the episode had its drop.
     """
     s, e, run_keys = reset_fn(keys, jnp.asarray(task_ids, jnp.int32))
     b = len(task_ids)
+    d = no_drop(b)
     parts: list[list[dict]] = [[] for _ in range(b)]
     for i in range(math.ceil(max_steps / CHUNK_STEPS)):
-        s, e, frames = chunk_fn(s, e, run_keys, jnp.uint32(i * CHUNK_STEPS))
+        s, e, d, frames = chunk_fn(s, e, d, run_keys, jnp.uint32(i * CHUNK_STEPS))
         frames = jax.device_get(frames)
         live = frames.pop("live")  # (steps, B): one contiguous run per env (pause, episode)
         for j in np.flatnonzero(live.any(0)):
@@ -243,7 +304,7 @@ def rollout_batch(
     success = np.asarray(jax.device_get(s.success), bool)
     keys = [k for k in (*_FRAME_KEYS, hdf5.EYE_IN_HAND_RGB) if k in frames]
     episodes = [{k: np.concatenate([p[k] for p in ps]) for k in keys} if ps else {} for ps in parts]
-    return episodes, success
+    return episodes, success, np.asarray(jax.device_get(d.used), bool)
 
 
 # ---- scheduling ----------------------------------------------------------------------------
@@ -324,6 +385,7 @@ def _write_task(
             "seed": seed,
             "attempts": counts["attempts"],
             "successes": counts["successes"],
+            "drops": counts["drops"],
         },
         required=required_keys(wrist),
     )
@@ -419,6 +481,7 @@ def config_kwargs(config) -> dict[str, Any]:
         batch_size=gen.batch_size,
         videos=bool(gen.get("videos", True)),
         wrist=bool(gen.get("wrist", False)),
+        drop_rate=float(gen.get("drop_rate", 0.0)),
     )
 
 
@@ -442,6 +505,7 @@ def generator_settings(**kwargs: Any) -> dict:
         "videos": bool(a["videos"]),
         "wrist": bool(a["wrist"]),
         "start_pause": START_PAUSE,
+        "drop_rate": float(a["drop_rate"]),
     }
 
 
@@ -513,9 +577,9 @@ def check_settings(out: str, settings: dict, what: str = "this call") -> None:
 
 
 @functools.lru_cache(maxsize=2)
-def _simulator(resolution: int, control_hz: float, wrist: bool = False):
-    """(env, reset_fn, chunk_fn) of one image size, control rate and camera set: a second
-    `generate` in the same process reuses the compiled rollout."""
+def _simulator(resolution: int, control_hz: float, wrist: bool = False, drop_rate: float = 0.0):
+    """(env, reset_fn, chunk_fn) of one image size, control rate, camera set and drop rate: a
+    second `generate` in the same process reuses the compiled rollout."""
     env = env_lib.Env(image_size=resolution, control_hz=control_hz)
     renderer = render_lib.Renderer(env.mj_model, resolution, resolution, scene.CAMERA_NAME)
     wrist_renderer = (
@@ -523,7 +587,8 @@ def _simulator(resolution: int, control_hz: float, wrist: bool = False):
         if wrist
         else None
     )
-    return env, make_reset_fn(env), make_chunk_fn(env, renderer, wrist_renderer=wrist_renderer)
+    chunk_fn = make_chunk_fn(env, renderer, wrist_renderer=wrist_renderer, drop_rate=drop_rate)
+    return env, make_reset_fn(env), chunk_fn
 
 
 def generate(
@@ -539,6 +604,7 @@ def generate(
     control_hz: float = 10.0,
     videos: bool = True,
     wrist: bool = False,
+    drop_rate: float = 0.0,
     overwrite: bool = False,
     progress: bool = True,
 ) -> dict:
@@ -558,9 +624,13 @@ def generate(
         accept a folder recorded with other settings).
       wrist: also render the gripper's eye-in-hand camera into obs/eye_in_hand_rgb
         (T, resolution, resolution, 3) uint8.
+      drop_rate: the fraction of episodes in which the jaws are forced open once as the
+        expert lifts or carries the object (`drop_step`); the expert picks it up again, and
+        the recorded actions are the expert's, so demos teach the recovery, not the drop.
     Returns:
-      {"tasks": {name: {"file", "instruction", "attempts", "successes", "kept",
+      {"tasks": {name: {"file", "instruction", "attempts", "successes", "kept", "drops",
        "success_rate", "mean_length", "status"}}, "totals": {...}, "settings", versions}.
+      "drops" counts the kept demos with a drop in them.
     """
     if demos_per_task < 1:
         raise DataError(f"demos_per_task must be >= 1, got {demos_per_task}")
@@ -569,6 +639,8 @@ def generate(
             f"batch_size, resolution and max_attempts must be positive; got "
             f"{batch_size}, {resolution}, {max_attempts}"
         )
+    if not 0.0 <= drop_rate <= 1.0:
+        raise DataError(f"drop_rate is a fraction of episodes in [0, 1], got {drop_rate}")
     if videos:  # fail now, not after the first task's simulation
         require_video_writer("generate's per-task videos")
     t_start = time.time()
@@ -584,13 +656,14 @@ def generate(
         control_hz=control_hz,
         videos=videos,
         wrist=wrist,
+        drop_rate=drop_rate,
     )
     if not overwrite:
         check_settings(out, settings)
     os.makedirs(out, exist_ok=True)
     if not os.path.exists(os.path.join(out, hdf5.DATASET_INFO)):
         _write_json(os.path.join(out, MARKER), {"settings": settings, "started": _now()})
-    env, reset_fn, chunk_fn = _simulator(resolution, control_hz, bool(wrist))
+    env, reset_fn, chunk_fn = _simulator(resolution, control_hz, bool(wrist), float(drop_rate))
 
     n = len(chosen)
     need = np.full(n, demos_per_task, np.int64)
@@ -600,6 +673,7 @@ def generate(
     # on how many extra attempts a batch happened to run.
     issued = np.zeros(n, np.int64)
     attempts, successes = np.zeros(n, np.int64), np.zeros(n, np.int64)
+    drops = np.zeros(n, np.int64)  # kept demos with their drop
     kept: list[list[dict]] = [[] for _ in range(n)]
     report: dict[str, dict] = {}
     first_frames: dict[int, np.ndarray] = {}
@@ -616,6 +690,7 @@ def generate(
                 "kept": summary["num_demos"],
                 "attempts": int(tf.attrs.get("attempts", 0)),
                 "successes": int(tf.attrs.get("successes", 0)),
+                "drops": int(tf.attrs.get("drops", 0)),
                 "mean_length": float(np.mean(summary["lengths"])),
             }
             tf.close()
@@ -645,14 +720,17 @@ def generate(
             attempt_ix[j] = issued[slots[j]]
             issued[slots[j]] += 1
         keys = episode_keys(t_keys[jnp.asarray(tix)], jnp.asarray(attempt_ix, jnp.uint32))
-        episodes, success = rollout_batch(reset_fn, chunk_fn, keys, task_ids[tix], max_steps)
+        episodes, success, dropped = rollout_batch(
+            reset_fn, chunk_fn, keys, task_ids[tix], max_steps
+        )
         i_batch += 1
-        for slot, ep, ok in zip(slots, episodes, success):
+        for slot, ep, ok, drop in zip(slots, episodes, success, dropped):
             if slot < 0 or need[slot] == 0:
                 continue
             attempts[slot] += 1
             if ok and ep:
                 successes[slot] += 1
+                drops[slot] += bool(drop)
                 kept[slot].append(ep)
                 need[slot] -= 1
                 if bar is not None:
@@ -666,6 +744,7 @@ def generate(
                     env,
                     attempts[i],
                     successes[i],
+                    drops[i],
                     seed,
                     videos,
                     first_frames,
@@ -679,7 +758,17 @@ def generate(
     for i, task in enumerate(chosen):  # tasks that never got a slot
         if task.name not in report:
             report[task.name] = _finish(
-                out, task, kept[i], env, attempts[i], successes[i], seed, videos, first_frames, i
+                out,
+                task,
+                kept[i],
+                env,
+                attempts[i],
+                successes[i],
+                drops[i],
+                seed,
+                videos,
+                first_frames,
+                i,
             )
 
     if first_frames:
@@ -710,6 +799,7 @@ def generate(
             "kept": int(sum(r["kept"] for r in rows)),
             "attempts": int(sum(r["attempts"] for r in rows)),
             "successes": int(sum(r["successes"] for r in rows)),
+            "drops": int(sum(r["drops"] for r in rows)),
             "short_tasks": [t.name for t, r in zip(chosen, rows) if r["kept"] < demos_per_task],
         },
         "tasks": {t.name: r for t, r in zip(chosen, rows)},
@@ -781,8 +871,15 @@ def _now() -> str:
     return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
-def _finish(out, task, demos, env, attempts, successes, seed, videos, first_frames, i) -> dict:
-    row = {"attempts": int(attempts), "successes": int(successes), "kept": len(demos)}
+def _finish(
+    out, task, demos, env, attempts, successes, drops, seed, videos, first_frames, i
+) -> dict:
+    row = {
+        "attempts": int(attempts),
+        "successes": int(successes),
+        "kept": len(demos),
+        "drops": int(drops),
+    }
     if not demos:
         return {**row, "file": None, "status": "no successful demo", "mean_length": None}
     written = _write_task(out, task, demos, env, row, seed, videos)
@@ -815,6 +912,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--control_hz", type=float, default=10.0)
     p.add_argument("--videos", type=int, default=1)
     p.add_argument("--wrist", type=int, default=0, help="also render the wrist camera")
+    p.add_argument(
+        "--drop_rate",
+        type=float,
+        default=0.0,
+        help="fraction of episodes with the jaws forced open once while carrying (recoveries)",
+    )
     p.add_argument("--overwrite", type=int, default=0)
     a = p.parse_args(argv)
     summary = generate(
@@ -829,12 +932,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
         control_hz=a.control_hz,
         videos=bool(a.videos),
         wrist=bool(a.wrist),
+        drop_rate=a.drop_rate,
         overwrite=bool(a.overwrite),
     )
     tot = summary["totals"]
     print(
         f"kept {tot['kept']} demos of {tot['tasks']} tasks ({tot['successes']} successes in "
         f"{tot['attempts']} episodes) in {summary['elapsed_s']} s -> {a.out}"
+        + (f"; {tot['drops']} kept demos recover from a drop" if a.drop_rate else "")
     )
     for name, r in summary["tasks"].items():
         rate = "-" if r["success_rate"] is None else f"{r['success_rate']:.2f}"
