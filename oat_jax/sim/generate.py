@@ -701,6 +701,10 @@ def generate(
     t_keys = jnp.stack([task_key(seed, t.name) for t in chosen])
     max_steps = int(max(int(env.horizon[j]) for j in task_ids))
 
+    def finish(i: int) -> dict:  # task i's file and report row, from its counts so far
+        counts = attempts[i], successes[i], drops[i]
+        return _finish(out, chosen[i], kept[i], env, *counts, seed, videos, first_frames, i)
+
     bar = None
     if progress and need.sum():
         from tqdm import tqdm
@@ -737,19 +741,7 @@ def generate(
                     bar.update(1)
         for i in np.unique(slots[real]):  # finished tasks go to disk now
             if (need[i] == 0 or issued[i] >= limit) and chosen[i].name not in report:
-                report[chosen[i].name] = _finish(
-                    out,
-                    chosen[i],
-                    kept[i],
-                    env,
-                    attempts[i],
-                    successes[i],
-                    drops[i],
-                    seed,
-                    videos,
-                    first_frames,
-                    i,
-                )
+                report[chosen[i].name] = finish(i)
                 kept[i] = []
         if bar is not None:
             bar.set_postfix(batches=i_batch, attempts=int(issued.sum()), tasks_done=len(report))
@@ -757,19 +749,7 @@ def generate(
         bar.close()
     for i, task in enumerate(chosen):  # tasks that never got a slot
         if task.name not in report:
-            report[task.name] = _finish(
-                out,
-                task,
-                kept[i],
-                env,
-                attempts[i],
-                successes[i],
-                drops[i],
-                seed,
-                videos,
-                first_frames,
-                i,
-            )
+            report[task.name] = finish(i)
 
     if first_frames:
         order = sorted(first_frames)
