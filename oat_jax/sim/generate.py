@@ -179,7 +179,7 @@ def drop_step(
     """One control step of the drop: (state, (B,) the expert's phase this step's action comes
     from, `drop_plan`'s armed and at, (B,) the expert's gripper command) -> (next state, (B,)
     the gripper command to execute: -1 (open) while the drop runs, else the expert's)."""
-    holding = functools.reduce(jnp.logical_or, [phase == p for p in _HOLDING])
+    holding = jnp.isin(phase, jnp.asarray(_HOLDING))
     held = jnp.where(holding, d.held + 1, 0)
     start = armed & ~d.used & (held == at)
     left = jnp.where(start, DROP_STEPS, d.left)
@@ -212,7 +212,7 @@ def make_chunk_fn(
 
     act = jax.vmap(_act_own_key)
 
-    def step(carry, t):
+    def step(carry, t, plan):
         s, e, d, run_keys = carry
         rgb, geom_id, _ = render_lib.render_batch(renderer, s.data)
         phase = e.phase  # the phase this step's action comes from
@@ -220,7 +220,7 @@ def make_chunk_fn(
         action = jnp.clip(action, -1.0, 1.0)
         executed = action
         if drop_rate > 0:
-            d, grip = drop_step(d, phase, *drop_plan(run_keys, drop_rate), action[:, 6])
+            d, grip = drop_step(d, phase, *plan, action[:, 6])
             executed = action.at[:, 6].set(grip)
         frame = {
             hdf5.AGENTVIEW_RGB: rgb,
@@ -240,8 +240,10 @@ def make_chunk_fn(
 
     @jax.jit
     def chunk(env_state, expert_state, drop, run_keys, t0):
+        # the episode's drop is drawn once per chunk, not in every step of the scan
+        plan = drop_plan(run_keys, drop_rate) if drop_rate > 0 else None
         (s, e, d, _), frames = jax.lax.scan(
-            step,
+            functools.partial(step, plan=plan),
             (env_state, expert_state, drop, run_keys),
             t0 + jnp.arange(steps, dtype=jnp.uint32),
         )
